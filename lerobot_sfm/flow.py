@@ -1,0 +1,157 @@
+"""Flow matching on placements: the path, the velocity network, the solver.
+
+Path (linear interpolant, noise at ``t = 0``, data at ``t = 1``):
+
+    Z_t = (1 - t) Z_0 + t R,    Z_0 ~ N(0, sigma^2 I),    target velocity  dZ/dt = R - Z_0
+
+Endpoint estimate from any point on the path: ``R_flow = Z_t + (1 - t) v(Z_t, t, h)``.
+
+Velocity network: one token per atom,
+``h_j = Linear(Z_t[j, :]) + psi(w_j) + shape(dt_j) + MLP(t)``, self-attention blocks over the ``M``
+tokens with AdaLN conditioning on ``c = MLP(t) + h + length``, and a head back to an ``L``-vector
+per token. Tokens carry no per-atom table, so a pruned (smaller) dictionary needs no change.
+
+Guidance: ``v = v_null + s (v_cond - v_null)``, where ``v_null`` uses a learned null context.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import torch
+from torch import Tensor, nn
+
+
+def interpolate(z0: Tensor, target: Tensor, t: Tensor) -> tuple[Tensor, Tensor]:
+    """Point ``Z_t`` on the path and the target velocity ``R - Z_0``; ``t`` is ``(B,)``."""
+    tt = t.view(-1, *([1] * (target.dim() - 1)))
+    return (1 - tt) * z0 + tt * target, target - z0
+
+
+def endpoint(z_t: Tensor, t: Tensor, velocity: Tensor) -> Tensor:
+    """Predicted clean endpoint ``R_flow = Z_t + (1 - t) v``."""
+    return z_t + (1 - t.view(-1, *([1] * (z_t.dim() - 1)))) * velocity
+
+
+def sinusoidal(x: Tensor, dim: int, max_period: float = 10_000.0) -> Tensor:
+    """``(...,)`` scalars to ``(..., dim)`` sinusoidal features."""
+    half = dim // 2
+    freqs = torch.exp(-math.log(max_period) * torch.arange(half, device=x.device, dtype=torch.float32) / half)
+    args = x.to(torch.float32)[..., None] * freqs
+    return torch.cat([torch.cos(args), torch.sin(args)], dim=-1)
+
+
+class AdaLNBlock(nn.Module):
+    """Pre-norm self-attention and MLP, each modulated by the condition (shift, scale, gate)."""
+
+    def __init__(self, dim: int, heads: int) -> None:
+        super().__init__()
+        self.norm1 = nn.LayerNorm(dim, elementwise_affine=False)
+        self.attn = nn.MultiheadAttention(dim, heads, batch_first=True)
+        self.norm2 = nn.LayerNorm(dim, elementwise_affine=False)
+        self.mlp = nn.Sequential(nn.Linear(dim, 4 * dim), nn.GELU(), nn.Linear(4 * dim, dim))
+        self.modulation = nn.Linear(dim, 6 * dim)
+        nn.init.zeros_(self.modulation.weight)  # AdaLN-zero: every block starts as the identity
+        nn.init.zeros_(self.modulation.bias)
+
+    def forward(self, tokens: Tensor, cond: Tensor) -> Tensor:
+        shift1, scale1, gate1, shift2, scale2, gate2 = self.modulation(cond)[:, None].chunk(6, dim=-1)
+        h = self.norm1(tokens) * (1 + scale1) + shift1
+        tokens = tokens + gate1 * self.attn(h, h, h, need_weights=False)[0]
+        h = self.norm2(tokens) * (1 + scale2) + shift2
+        return tokens + gate2 * self.mlp(h)
+
+
+class VelocityNet(nn.Module):
+    """``v_theta(Z_t, t, h)``: ``(B, M, L)`` placements to ``(B, M, L)`` velocities.
+
+    Args:
+        length: ``L``, the timeline.
+        channels, max_len: ``C`` and ``K`` of the dictionary (for the atom-shape embedding).
+        dim, depth, heads: transformer size.
+        cond_dim: size of the context vector ``h`` (0: unconditional only).
+    """
+
+    def __init__(
+        self, length: int, channels: int, max_len: int, dim: int = 128, depth: int = 3, heads: int = 4, cond_dim: int = 0
+    ) -> None:
+        super().__init__()
+        self.length, self.dim = length, dim
+        self.row_in = nn.Linear(length, dim)
+        self.duration = nn.Sequential(nn.Linear(dim, dim), nn.SiLU(), nn.Linear(dim, dim))
+        self.shape = nn.Linear(channels * max_len, dim)
+        self.time = nn.Sequential(nn.Linear(dim, dim), nn.SiLU(), nn.Linear(dim, dim))
+        self.timeline = nn.Linear(dim, dim)
+        self.context = nn.Linear(cond_dim, dim) if cond_dim > 0 else None
+        self.null_context = nn.Parameter(torch.zeros(dim))
+        self.blocks = nn.ModuleList(AdaLNBlock(dim, heads) for _ in range(depth))
+        self.norm_out = nn.LayerNorm(dim, elementwise_affine=False)
+        self.modulation_out = nn.Linear(dim, 2 * dim)
+        self.head = nn.Linear(dim, length)
+        for layer in (self.modulation_out, self.head):
+            nn.init.zeros_(layer.weight)
+            nn.init.zeros_(layer.bias)
+
+    def condition(self, t: Tensor, context: Tensor | None, drop: Tensor | None, valid_len: Tensor) -> Tensor:
+        """``(B, dim)`` AdaLN condition from time, context (or null where ``drop``), timeline length."""
+        c = self.time(sinusoidal(t * 1000, self.dim)) + self.timeline(sinusoidal(valid_len, self.dim, 2 * self.length))
+        if context is None or self.context is None:
+            return c + self.null_context
+        h = self.context(context)
+        if drop is not None:
+            h = torch.where(drop[:, None], self.null_context.expand_as(h), h)
+        return c + h
+
+    def forward(
+        self,
+        z_t: Tensor,
+        t: Tensor,
+        widths: Tensor,
+        effective_atoms: Tensor,
+        context: Tensor | None = None,
+        drop: Tensor | None = None,
+        valid_len: Tensor | None = None,
+    ) -> Tensor:
+        b = z_t.shape[0]
+        if valid_len is None:
+            valid_len = torch.full((b,), float(self.length), device=z_t.device)
+        cond = self.condition(t, context, drop, valid_len)
+        atom_tokens = self.duration(sinusoidal(widths, self.dim, 4 * self.length)) + self.shape(
+            effective_atoms.flatten(1)
+        )
+        tokens = self.row_in(z_t) + atom_tokens[None] + self.time(sinusoidal(t * 1000, self.dim))[:, None]
+        for block in self.blocks:
+            tokens = block(tokens, cond)
+        shift, scale = self.modulation_out(cond)[:, None].chunk(2, dim=-1)
+        return self.head(self.norm_out(tokens) * (1 + scale) + shift)
+
+
+VelocityFn = Callable[[Tensor, Tensor], Tensor]
+
+
+def guided(velocity: Callable[[Tensor, Tensor, bool], Tensor], scale: float) -> VelocityFn:
+    """Classifier-free guidance ``v_null + s (v_cond - v_null)``; ``s = 1`` is one conditional pass."""
+    if scale == 1.0:
+        return lambda z, t: velocity(z, t, False)
+    return lambda z, t: velocity(z, t, True) + scale * (velocity(z, t, False) - velocity(z, t, True))
+
+
+def integrate(velocity: VelocityFn, z0: Tensor, steps: int, method: str = "euler") -> Tensor:
+    """Solve ``dZ/dt = v(Z, t)`` from ``t = 0`` to ``1`` with ``steps`` uniform steps.
+
+    ``euler`` costs one network call a step; ``heun`` (second order, trapezoidal) two.
+    One Euler step is exactly the endpoint prediction ``R_flow`` at ``t = 0``.
+    """
+    if steps < 1:
+        raise ValueError(f"steps must be >= 1, got {steps}")
+    if method not in ("euler", "heun"):
+        raise ValueError(f"unknown sampler {method!r}: use 'euler' or 'heun'")
+    z, dt = z0, 1.0 / steps
+    for i in range(steps):
+        t = torch.full((z.shape[0],), i * dt, device=z.device, dtype=z.dtype)
+        v = velocity(z, t)
+        if method == "heun":
+            v = 0.5 * (v + velocity(z + dt * v, t + dt))
+        z = z + dt * v
+    return z

@@ -1,0 +1,129 @@
+"""Trajectory forecasting with the joint model: observed prefix in, future paths out.
+
+The timeline covers the observed prefix and the future (``L = T_obs + T_pred``) in the chosen
+frame, anchored at the last observed point; the context ``h`` is the observed prefix in that
+frame. Errors are reported on the future part, in physical units.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from .frames import check_frame, frame_scale, from_frame, to_frame
+from .model import SFMModel, SFMModelConfig, check_finite
+from .train import fit
+
+
+def constant_velocity(observed: Tensor, pred_len: int) -> Tensor:
+    """Deterministic baseline: continue the last observed step, ``(B, C, T_obs)`` to ``(B, C, T_pred)``."""
+    velocity = observed[..., -1:] - observed[..., -2:-1]
+    steps = torch.arange(1, pred_len + 1, dtype=observed.dtype, device=observed.device)
+    return observed[..., -1:] + velocity * steps
+
+
+class Forecaster:
+    """A joint model fitted to forecast ``pred_len`` steps from ``obs_len`` observed ones.
+
+    Args:
+        channels: coordinates per step.
+        obs_len, pred_len: the split of every window.
+        frame: ``"position"`` or ``"displacement"``.
+        scale: physical units per model unit (default: measured on the training windows).
+        model: overrides of :class:`SFMModelConfig` fields (``num_atoms``, ``max_atom_len``, ...).
+    """
+
+    def __init__(
+        self,
+        channels: int,
+        obs_len: int,
+        pred_len: int,
+        frame: str = "displacement",
+        scale: float | None = None,
+        **model: object,
+    ) -> None:
+        check_frame(frame)
+        if obs_len < 2:
+            raise ValueError(f"obs_len must be >= 2 (constant velocity and the frames need two points), got {obs_len}")
+        self.obs_len, self.pred_len, self.frame, self.scale = obs_len, pred_len, frame, scale
+        length = obs_len + pred_len
+        self.config = SFMModelConfig(channels=channels, length=length, cond_dim=channels * obs_len, **model)
+        self.model = SFMModel(self.config)
+
+    @property
+    def anchor_index(self) -> int:
+        return self.obs_len - 1
+
+    def _check(self, x: Tensor, steps: int, what: str) -> None:
+        if x.dim() != 3 or x.shape[1] != self.config.channels or x.shape[2] != steps:
+            raise ValueError(
+                f"{what} must be (N, {self.config.channels}, {steps}) = (windows, coordinates, steps), "
+                f"got {tuple(x.shape)}"
+            )
+        check_finite(what, x)
+
+    def encode(self, windows: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Physical windows ``(N, C, L)`` to model-frame trajectories, validity and context."""
+        y, valid = to_frame(windows, self.anchor_index, self.frame, self.scale)
+        return y, valid, self.context(y[..., : self.obs_len])
+
+    def context(self, observed_frame: Tensor) -> Tensor:
+        """``(B, C*T_obs)`` context from the observed prefix in the model frame."""
+        if self.frame == "displacement":
+            observed_frame = observed_frame.clone()
+            observed_frame[..., 0] = 0  # the first step has no predecessor
+        return observed_frame.flatten(1)
+
+    def fit(
+        self,
+        windows: Tensor,
+        steps: int = 1000,
+        batch_size: int = 64,
+        lr: float = 1e-3,
+        seed: int = 0,
+        progress: bool = True,
+    ) -> list[dict[str, float]]:
+        """Fit the dictionary and the flow jointly on physical windows ``(N, C, T_obs + T_pred)``."""
+        self._check(windows, self.obs_len + self.pred_len, "training windows")
+        torch.manual_seed(seed)
+        if self.scale is None:
+            self.scale = frame_scale(windows, self.anchor_index, self.frame)
+        y, valid, cond = self.encode(windows)
+        self.model.dictionary.init_from_segments(y, valid, generator=torch.Generator().manual_seed(seed))
+        gen = torch.Generator().manual_seed(seed + 1)
+
+        def loss_fn(step: int):
+            idx = torch.randint(len(y), (batch_size,), generator=gen)
+            return self.model.loss(y[idx], valid[idx], cond[idx])
+
+        return fit(self.model, loss_fn, steps, lr=lr, progress=progress, desc="sfm")
+
+    @torch.no_grad()
+    def predict(self, observed: Tensor, num_samples: int = 1, deterministic: bool = False, **sampling) -> Tensor:
+        """Future paths ``(B, num_samples, C, T_pred)`` from observed prefixes ``(B, C, T_obs)``.
+
+        ``deterministic`` integrates from ``Z_0 = 0`` (one sample: the flow's mode).
+        """
+        self._check(observed, self.obs_len, "observed prefix")
+        if self.scale is None:
+            raise ValueError("the forecaster is not fitted: call fit() first (its frame scale is unknown)")
+        self.model.eval()
+        padded = torch.cat([observed, observed[..., -1:].expand(-1, -1, self.pred_len)], dim=-1)
+        y, _, cond = self.encode(padded)
+        if deterministic:
+            shape = (observed.shape[0] * num_samples, self.model.dictionary.num_atoms, self.config.length)
+            sampling["noise"] = torch.zeros(shape)
+        gen = self.model.generate(cond, num_samples, **sampling)  # (B, S, C, L)
+        anchor = observed[..., -1][:, None].expand(-1, num_samples, -1)
+        path = from_frame(gen, anchor, self.anchor_index, self.frame, self.scale)
+        return path[..., self.obs_len :]
+
+    @torch.no_grad()
+    def reconstruct(self, windows: Tensor) -> tuple[Tensor, Tensor]:
+        """Dictionary-side reconstruction of physical windows and their binary placements."""
+        self._check(windows, self.obs_len + self.pred_len, "windows")
+        y, valid, _ = self.encode(windows)
+        events = self.model.infer_placement(y, valid, sample=False)
+        y_hat, _ = self.model.compose(events)
+        x_hat = from_frame(y_hat, windows[..., self.anchor_index], self.anchor_index, self.frame, self.scale)
+        return x_hat, events

@@ -1,0 +1,345 @@
+"""The joint model: dictionary side and flow side trained through one graph.
+
+    loss = Psi(R_dec) + ||v(Z_t, t, h) - (R_dec - Z_0)||^2 + beta * Psi(R_flow)
+
+``R_dec`` is the placement the dictionary side infers for the trajectory (straight-through
+Bernoulli over the placement encoder's logits, or the paper's per-trajectory table), ``R_flow`` the
+flow's endpoint estimate. Sampling integrates the flow from noise, thresholds at 0.5 and
+synthesises the trajectory from the dictionary: every step of the output is a step of an atom.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+import torch
+from torch import Tensor, nn
+
+from .energy import EnergyWeights, legality_energy
+from .flow import VelocityNet, endpoint, guided, integrate, interpolate
+from .placement import (
+    Event,
+    PlacementEncoder,
+    PlacementTable,
+    binarize,
+    decompose,
+    gate,
+    straight_through_bernoulli,
+    synthesize,
+)
+from .primitives import PrimitiveDictionary
+
+
+@dataclass
+class SFMModelConfig:
+    """Sizes and weights of the joint model.
+
+    Attributes:
+        channels: ``C``, coordinates per step (2 for 2-D paths, the action dimension for a policy).
+        length: ``L``, the timeline the placements live on.
+        num_atoms: ``M``, dictionary size.
+        max_atom_len: ``K``, the longest atom, ``<= L``.
+        cond_dim: size of the conditioning features (0: unconditional generation only).
+        alpha: steepness of the length masks.
+        use_length_mask: False gives every atom length ``K`` (ablation "without mask").
+        placement: ``"encoder"`` (amortized, streams) or ``"table"`` (per-trajectory logits, paper).
+        num_trajectories: rows of the table when ``placement="table"``.
+        encoder_hidden: width of the placement encoder.
+        init_rate: starting onset probability per step.
+        dim, depth, heads: the velocity network's transformer.
+        context_hidden: width of the context encoder MLP.
+        sigma: std of the flow's source noise ``Z_0``.
+        beta: weight of ``Psi(R_flow)`` in the joint loss.
+        p_uncond: probability of dropping the context in training (for guidance).
+        guidance: classifier-free guidance scale at sampling (1: no guidance).
+        sample_steps: ODE steps at sampling.
+        sampler: ``"euler"`` or ``"heun"``.
+        detach_target: stop the flow target's gradient into the dictionary side (ablation).
+        null_weight: weight of "no owner" in the gate's soft backward.
+        energy: weights of the legality energy.
+    """
+
+    channels: int
+    length: int
+    num_atoms: int = 64
+    max_atom_len: int = 16
+    cond_dim: int = 0
+    alpha: float = 4.0
+    use_length_mask: bool = True
+    placement: str = "encoder"
+    num_trajectories: int = 0
+    encoder_hidden: int = 64
+    init_rate: float = 0.1
+    dim: int = 128
+    depth: int = 3
+    heads: int = 4
+    context_hidden: int = 256
+    sigma: float = 1.0
+    beta: float = 0.1
+    p_uncond: float = 0.1
+    guidance: float = 1.0
+    sample_steps: int = 10
+    sampler: str = "euler"
+    detach_target: bool = False
+    null_weight: float = 0.25
+    energy: EnergyWeights = field(default_factory=EnergyWeights)
+
+    def __post_init__(self) -> None:
+        if isinstance(self.energy, dict):
+            self.energy = EnergyWeights(**self.energy)
+        self.validate()
+
+    def validate(self) -> None:
+        """Raise ``ValueError`` naming the field to change when the sizes cannot work together."""
+        if self.channels < 1:
+            raise ValueError(f"channels must be >= 1, got {self.channels}")
+        if self.max_atom_len < 1:
+            raise ValueError(f"max_atom_len must be >= 1, got {self.max_atom_len}")
+        if self.length < self.max_atom_len:
+            raise ValueError(
+                f"the timeline (length={self.length}) is shorter than the longest atom "
+                f"(max_atom_len={self.max_atom_len}): lower max_atom_len or lengthen the timeline"
+            )
+        if self.placement not in ("encoder", "table"):
+            raise ValueError(f"placement must be 'encoder' or 'table', got {self.placement!r}")
+        if self.placement == "table" and self.num_trajectories < 1:
+            raise ValueError("placement='table' needs num_trajectories (the table's row count)")
+        if self.sampler not in ("euler", "heun"):
+            raise ValueError(f"sampler must be 'euler' or 'heun', got {self.sampler!r}")
+        if self.dim % self.heads:
+            raise ValueError(f"dim ({self.dim}) must be divisible by heads ({self.heads})")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def check_finite(name: str, value: Tensor) -> None:
+    """Raise ``ValueError`` when ``value`` holds NaN or inf, naming it and where."""
+    if not torch.isfinite(value).all():
+        bad = (~torch.isfinite(value)).nonzero()[0].tolist()
+        raise ValueError(f"{name} holds NaN or inf (first at index {bad}); clean or drop those samples")
+
+
+class SFMModel(nn.Module):
+    """Sparse compositional flow matching over a learned primitive dictionary."""
+
+    def __init__(self, config: SFMModelConfig) -> None:
+        super().__init__()
+        config.validate()
+        self.config = c = config
+        self.dictionary = PrimitiveDictionary(
+            c.num_atoms, c.channels, c.max_atom_len, c.alpha, use_length_mask=c.use_length_mask
+        )
+        if c.placement == "encoder":
+            self.placement = PlacementEncoder(c.channels, c.num_atoms, c.encoder_hidden, c.init_rate)
+        else:
+            self.placement = PlacementTable(c.num_trajectories, c.num_atoms, c.length, c.init_rate)
+        self.context_encoder = (
+            nn.Sequential(
+                nn.Linear(c.cond_dim, c.context_hidden),
+                nn.GELU(),
+                nn.Linear(c.context_hidden, c.context_hidden),
+                nn.GELU(),
+                nn.Linear(c.context_hidden, c.dim),
+            )
+            if c.cond_dim > 0
+            else None
+        )
+        self.velocity = VelocityNet(
+            c.length, c.channels, c.max_atom_len, c.dim, c.depth, c.heads, cond_dim=c.dim if c.cond_dim else 0
+        )
+
+    # ----------------------------------------------------------------------------- input checks
+    def check_inputs(self, x: Tensor | None = None, valid: Tensor | None = None, cond: Tensor | None = None) -> None:
+        """Raise ``ValueError`` naming the problem for a trajectory batch of the wrong kind."""
+        c = self.config
+        if x is not None:
+            if x.dim() != 3:
+                raise ValueError(
+                    f"trajectories must be (batch, channels, length) = (B, {c.channels}, {c.length}), "
+                    f"got rank {x.dim()} shape {tuple(x.shape)}"
+                )
+            if x.shape[1] != c.channels:
+                raise ValueError(
+                    f"trajectories have {x.shape[1]} coordinates but the dictionary composes {c.channels}: "
+                    f"build the model with channels={x.shape[1]} or select the matching features"
+                )
+            if x.shape[2] != c.length:
+                raise ValueError(
+                    f"trajectories have {x.shape[2]} steps but the timeline is length={c.length}; pad "
+                    f"shorter ones and pass a validity mask"
+                )
+            check_finite("trajectory", x)
+        if valid is not None and x is not None and valid.shape != (x.shape[0], x.shape[2]):
+            raise ValueError(f"valid must be (B, L) = {(x.shape[0], x.shape[2])}, got {tuple(valid.shape)}")
+        if cond is not None:
+            if c.cond_dim == 0:
+                raise ValueError("this model is unconditional (cond_dim=0) but a context was given")
+            if cond.dim() != 2 or cond.shape[1] != c.cond_dim:
+                raise ValueError(f"context must be (B, {c.cond_dim}), got {tuple(cond.shape)}")
+            check_finite("context", cond)
+
+    # ----------------------------------------------------------------------------- dictionary side
+    def onset_mask(self, valid: Tensor) -> Tensor:
+        """``(B, 1, L)``: onsets allowed up to the last valid step of each trajectory."""
+        steps = torch.arange(valid.shape[-1], device=valid.device)
+        last = (valid * (steps + 1)).amax(-1, keepdim=True)
+        return (steps < last)[:, None].to(torch.float32)
+
+    def placement_logits(self, x: Tensor, valid: Tensor, index: Tensor | None = None) -> Tensor:
+        """``(B, M, L)`` onset logits of the dictionary side."""
+        if self.config.placement == "table":
+            return self.placement(index)
+        d = self.dictionary
+        return self.placement(x, valid, d.effective_atoms(), d.length_masks())
+
+    def infer_placement(
+        self, x: Tensor, valid: Tensor | None = None, index: Tensor | None = None, sample: bool | None = None
+    ) -> Tensor:
+        """``R_dec``: binary straight-through onsets ``(B, M, L)`` that explain ``x``."""
+        self.check_inputs(x, valid)
+        valid = torch.ones(x.shape[0], x.shape[2], dtype=torch.bool, device=x.device) if valid is None else valid
+        sample = self.training if sample is None else sample
+        logits = self.placement_logits(x, valid, index)
+        return straight_through_bernoulli(logits, sample=sample) * self.onset_mask(valid)
+
+    def compose(self, events: Tensor) -> tuple[Tensor, Tensor]:
+        """Synthesis ``D(R)``: trajectories ``(B, C, L)`` and the gate ``(B, M, K, L)`` of binary events."""
+        d = self.dictionary
+        g = gate(events, d.integer_widths(), d.length_masks(), self.config.null_weight)
+        return synthesize(g, d.effective_atoms()), g
+
+    def energy(self, x: Tensor, valid: Tensor, events: Tensor) -> tuple[Tensor, dict[str, Tensor], Tensor]:
+        """``Psi`` per trajectory, its terms and the synthesis, for binary events ``(B, M, L)``."""
+        d = self.dictionary
+        x_hat, g = self.compose(events)
+        total, terms = legality_energy(
+            x, valid, events, g, x_hat, d.effective_atoms(), d.integer_widths(), d.length_masks(), self.config.energy
+        )
+        return total, terms, x_hat
+
+    # ----------------------------------------------------------------------------- flow side
+    def encode_context(self, cond: Tensor | None) -> Tensor | None:
+        return None if cond is None or self.context_encoder is None else self.context_encoder(cond)
+
+    def velocity_field(
+        self, z: Tensor, t: Tensor, h: Tensor | None, drop: Tensor | None = None, valid_len: Tensor | None = None
+    ) -> Tensor:
+        d = self.dictionary
+        return self.velocity(z, t, d.soft_widths(), d.effective_atoms(), h, drop, valid_len)
+
+    def loss(
+        self,
+        x: Tensor,
+        valid: Tensor | None = None,
+        cond: Tensor | None = None,
+        index: Tensor | None = None,
+    ) -> tuple[Tensor, dict[str, Tensor]]:
+        """The joint objective per trajectory ``(B,)`` and its parts (each ``(B,)``, for logging).
+
+        Args:
+            x: ``(B, C, L)`` trajectories in the model's frame.
+            valid: ``(B, L)`` booleans (default: all valid).
+            cond: ``(B, cond_dim)`` context features, or None.
+            index: ``(B,)`` trajectory ids, for ``placement="table"``.
+        """
+        c = self.config
+        self.check_inputs(x, valid, cond)
+        b = x.shape[0]
+        valid = torch.ones(b, c.length, dtype=torch.bool, device=x.device) if valid is None else valid.bool()
+        onsets = self.onset_mask(valid)
+        r_dec = self.infer_placement(x, valid, index)
+        psi_dec, terms, _ = self.energy(x, valid, r_dec)
+
+        target = r_dec.detach() if c.detach_target else r_dec
+        z0 = c.sigma * torch.randn_like(target)
+        t = torch.rand(b, device=x.device)
+        z_t, v_target = interpolate(z0, target, t)
+        h = self.encode_context(cond)
+        drop = torch.rand(b, device=x.device) < c.p_uncond if h is not None else None
+        valid_len = onsets.sum((1, 2))
+        v = self.velocity_field(z_t, t, h, drop, valid_len)
+        fm = ((v - v_target) ** 2 * onsets).sum((1, 2)) / (c.num_atoms * valid_len.clamp(min=1))
+
+        r_flow = binarize(endpoint(z_t, t, v)) * onsets
+        psi_flow, _, _ = self.energy(x, valid, r_flow)
+        loss = psi_dec + fm + c.beta * psi_flow
+        parts = {f"psi_{k}": v for k, v in terms.items()}
+        parts.update(psi_dec=psi_dec, flow=fm, psi_flow=psi_flow, events=r_dec.detach().sum((1, 2)))
+        return loss, parts
+
+    # ----------------------------------------------------------------------------- sampling
+    @torch.no_grad()
+    def sample_placement(
+        self,
+        cond: Tensor | None = None,
+        num_samples: int = 1,
+        noise: Tensor | None = None,
+        steps: int | None = None,
+        sampler: str | None = None,
+        guidance: float | None = None,
+        valid_len: Tensor | None = None,
+        batch_size: int | None = None,
+    ) -> Tensor:
+        """Binary placements ``(B * num_samples, M, L)`` integrated from noise, thresholded at 0.5.
+
+        ``noise`` ``(B * num_samples, M, L)`` fixes ``Z_0`` (zeros: the deterministic sample);
+        samples of one context are consecutive rows.
+        """
+        c = self.config
+        self.check_inputs(cond=cond)
+        if batch_size is None:
+            batch_size = cond.shape[0] if cond is not None else 1
+        n = batch_size * num_samples
+        device = self.dictionary.atoms.device
+        if noise is None:
+            noise = c.sigma * torch.randn(n, self.dictionary.num_atoms, c.length, device=device)
+        elif noise.shape != (n, self.dictionary.num_atoms, c.length):
+            raise ValueError(f"noise must be {(n, self.dictionary.num_atoms, c.length)}, got {tuple(noise.shape)}")
+        h = self.encode_context(cond)
+        if h is not None:
+            h = h.repeat_interleave(num_samples, dim=0)
+        if valid_len is None:
+            valid_len = torch.full((n,), float(c.length), device=device)
+        onsets = (torch.arange(c.length, device=device)[None] < valid_len[:, None]).to(noise.dtype)[:, None]
+        null = torch.ones(n, dtype=torch.bool, device=device)
+
+        def velocity(z: Tensor, t: Tensor, use_null: bool) -> Tensor:
+            return self.velocity_field(z, t, h, null if use_null else None, valid_len)
+
+        scale = c.guidance if guidance is None else guidance
+        z1 = integrate(guided(velocity, scale if h is not None else 1.0), noise, steps or c.sample_steps, sampler or c.sampler)
+        return (z1 > 0.5).to(noise.dtype) * onsets
+
+    @torch.no_grad()
+    def generate(self, cond: Tensor | None = None, num_samples: int = 1, **kwargs) -> Tensor:
+        """Sampled trajectories ``(B, num_samples, C, L)`` in the model's frame."""
+        events = self.sample_placement(cond, num_samples, **kwargs)
+        x, _ = self.compose(events)
+        return x.reshape(-1, num_samples, *x.shape[1:])
+
+    @torch.no_grad()
+    def decompose(self, events: Tensor) -> list[list[Event]]:
+        """The events (atom, onset, length, owned steps) behind binary placements ``(B, M, L)``."""
+        _, g = self.compose(events)
+        return decompose(g, self.dictionary.integer_widths())
+
+    # ----------------------------------------------------------------------------- pruning
+    @torch.no_grad()
+    def atom_usage(self, x: Tensor, valid: Tensor | None = None, index: Tensor | None = None) -> Tensor:
+        """``(M,)`` steps owned by each atom over ``x``, with the deterministic placement."""
+        events = self.infer_placement(x, valid, index, sample=False)
+        _, g = self.compose(events)
+        return g.sum((0, 2, 3))
+
+    @torch.no_grad()
+    def prune(self, usage: Tensor, min_fraction: float = 0.0) -> Tensor:
+        """Remove atoms owning at most ``min_fraction`` of all owned steps; returns the keep mask.
+
+        The velocity network's tokens have no per-atom parameters, so it serves the smaller set.
+        """
+        keep = usage > min_fraction * usage.sum()
+        self.dictionary.keep(keep)
+        self.placement.keep(keep)
+        self.config.num_atoms = int(keep.sum())
+        return keep

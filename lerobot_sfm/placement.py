@@ -1,0 +1,226 @@
+"""Placements: binary onsets, the winner-take-all gate and synthesis ``D(R)``.
+
+A placement ``R`` is an ``(B, M, L)`` array: ``R[b, j, k] = 1`` means atom ``j`` starts at step ``k``
+of trajectory ``b``. An event ``(j, k)`` covers steps ``k .. k + wbar_j - 1``. Per-event quantities
+live in two layouts:
+
+- *band* ``(B, M, L, K)``: ``[j, k, s]`` is event ``(j, k)`` at its own offset ``s`` (time ``k + s``);
+- *time* ``(B, M, K, L)``: ``[j, s, t]`` is event ``(j, t - s)`` at time ``t``.
+
+Synthesis is one contraction in the time layout:
+``x_hat[:, t] = sum_{j, s} G[j, s, t] * dt_j[:, s]``, with ``G`` the gate. The gate is hard in the
+forward pass (one owner per step: the covering event with the latest onset, ties to the lower atom
+index) and straight-through backward (a soft ownership over covering events weighted by their
+placement value), so wherever event ``(j, k)`` owns step ``t``, ``x_hat[:, t] == dt_j[:, t - k]``
+exactly, and steps no event covers are zero.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+
+def straight_through_bernoulli(logits: Tensor, sample: bool = True, generator=None) -> Tensor:
+    """Binary onsets from logits with the straight-through estimator.
+
+    ``b ~ Bernoulli(sigmoid(l))``, ``r = b + q - stopgrad(q)``: the forward value is binary, the
+    gradient is that of ``q = sigmoid(l)``. With ``sample=False`` the onsets are ``q > 0.5``.
+    """
+    q = torch.sigmoid(logits)
+    if sample:
+        b = (torch.rand(q.shape, generator=generator, device=q.device, dtype=q.dtype) < q).to(q.dtype)
+    else:
+        b = (q > 0.5).to(q.dtype)
+    return b + (q - q.detach())  # parenthesised: exactly b in the forward pass
+
+
+def binarize(placement: Tensor) -> Tensor:
+    """Events of a real-valued placement: forward ``R > 0.5``, backward through ``clamp(R, 0, 1)``.
+
+    A binary straight-through placement passes unchanged, so one function serves the dictionary
+    side (``R_dec``) and the flow side (``R_flow``).
+    """
+    soft = placement.clamp(0, 1)
+    return (placement.detach() > 0.5).to(placement.dtype) + (soft - soft.detach())
+
+
+def _offset_index(length: int, max_len: int, device) -> tuple[Tensor, Tensor]:
+    """``(K, L)`` index ``t - s`` for the time layout and whether it is a real onset (``>= 0``)."""
+    s = torch.arange(max_len, device=device)[:, None]
+    t = torch.arange(length, device=device)[None, :]
+    return (t - s).clamp(min=0), t - s >= 0
+
+
+def band_to_time(band: Tensor) -> Tensor:
+    """``(..., L, K)`` band ``[k, s]`` to ``(..., K, L)`` time layout ``[s, t] = band[t - s, s]``."""
+    length, max_len = band.shape[-2], band.shape[-1]
+    idx, ok = _offset_index(length, max_len, band.device)
+    gathered = band.transpose(-1, -2).gather(-1, idx.expand(*band.shape[:-2], max_len, length))
+    return gathered * ok.to(band.dtype)
+
+
+def time_to_band(timeline: Tensor) -> Tensor:
+    """``(..., K, L)`` time layout to ``(..., L, K)`` band ``[k, s] = timeline[s, k + s]``."""
+    max_len, length = timeline.shape[-2], timeline.shape[-1]
+    s = torch.arange(max_len, device=timeline.device)[:, None]
+    k = torch.arange(length, device=timeline.device)[None, :]
+    idx, ok = (k + s).clamp(max=length - 1), k + s < length
+    gathered = timeline.gather(-1, idx.expand(*timeline.shape[:-2], max_len, length))
+    return (gathered * ok.to(timeline.dtype)).transpose(-1, -2)
+
+
+def gate(events: Tensor, widths: Tensor, soft_masks: Tensor, null_weight: float = 0.25) -> Tensor:
+    """The per-event winner-take-all gate, ``(B, M, K, L)`` in the time layout.
+
+    Args:
+        events: ``(B, M, L)`` binary straight-through placement (see :func:`binarize`).
+        widths: ``(M,)`` integer lengths ``wbar_j`` (straight-through values are fine).
+        soft_masks: ``(M, K)`` soft length masks, used by the backward surrogate.
+        null_weight: weight of "no owner" in the soft ownership; bounds its gradient by ``1/null``.
+
+    Forward: at every step, the covering event with the latest onset (ties: lower atom index)
+    owns it. Backward: ``soft[e, t] = R_e m_e(t - k_e) / (null + sum_e' R_e' m_e'(t - k_e'))``.
+    """
+    b, m, length = events.shape
+    max_len = soft_masks.shape[-1]
+    idx, ok = _offset_index(length, max_len, events.device)
+    on_time = events.detach()[:, :, idx] > 0.5  # (B, M, K, L): event (j, t-s) is on
+    within = torch.arange(max_len, device=events.device)[None, :] < widths.detach().round()[:, None]
+    cover = on_time & ok & within[None, :, :, None]
+    # First covering event in (s, j) order = latest onset, then lowest atom index.
+    flat = cover.permute(0, 2, 1, 3).reshape(b, max_len * m, length)
+    winner = flat.to(torch.uint8).argmax(dim=1, keepdim=True)
+    hard = torch.zeros_like(flat, dtype=events.dtype).scatter_(1, winner, 1.0)
+    hard = hard * flat.any(dim=1, keepdim=True).to(events.dtype)
+    hard = hard.reshape(b, max_len, m, length).permute(0, 2, 1, 3)
+
+    weight = events[:, :, idx] * ok.to(events.dtype) * soft_masks[None, :, :, None]
+    soft = weight / (null_weight + weight.sum(dim=(1, 2), keepdim=True))
+    return hard + (soft - soft.detach())
+
+
+def synthesize(gate_time: Tensor, effective_atoms: Tensor) -> Tensor:
+    """``D(R)``: ``(B, C, L)`` trajectory from a time-layout gate and ``(M, C, K)`` effective atoms."""
+    return torch.einsum("bjst,jcs->bct", gate_time, effective_atoms)
+
+
+@dataclass(frozen=True)
+class Event:
+    """One primitive in a trajectory: ``atom`` starts at ``onset``, runs ``length`` steps, owns
+    ``owned`` of them (the rest are taken by a later event)."""
+
+    atom: int
+    onset: int
+    length: int
+    owned: int
+
+
+def decompose(gate_time: Tensor, widths: Tensor) -> list[list[Event]]:
+    """The events that own at least one step of each trajectory, in onset order.
+
+    Args:
+        gate_time: ``(B, M, K, L)`` gate (its forward values are read).
+        widths: ``(M,)`` integer lengths.
+    """
+    owned = time_to_band(gate_time.detach()).sum(-1)  # (B, M, L): steps each event owns
+    out = []
+    for row in owned:
+        atoms, onsets = torch.nonzero(row > 0.5, as_tuple=True)
+        order = torch.argsort(onsets * row.shape[0] + atoms)
+        out.append(
+            [
+                Event(int(atoms[i]), int(onsets[i]), int(widths[atoms[i]].round()), int(row[atoms[i], onsets[i]]))
+                for i in order
+            ]
+        )
+    return out
+
+
+class PlacementEncoder(nn.Module):
+    """Amortized placement inference: a trajectory to onset logits ``l(x)``, ``(B, M, L)``.
+
+    The onset probability factorises as ``q_{j,k} = rate_k * softmax_j(score_{j,k})``: a temporal
+    conv net decides *whether* a primitive starts at ``k`` and, with the matching cost of every
+    effective atom against the trajectory at ``k``, *which* one. The factorisation keeps the
+    expected number of onsets per step at most one, the regime legal placements live in.
+
+    Args:
+        channels: ``C``.
+        num_atoms: ``M`` (the per-atom head is sliced when atoms are pruned).
+        hidden: width of the conv net.
+        init_rate: starting onset probability per step (about one event per ``1 / init_rate`` steps).
+    """
+
+    def __init__(
+        self, channels: int, num_atoms: int, hidden: int = 64, init_rate: float = 0.1, init_match_scale: float = 10.0
+    ) -> None:
+        super().__init__()
+        self.inp = nn.Conv1d(channels + 1, hidden, 5, padding=2)
+        self.blocks = nn.ModuleList(
+            nn.Conv1d(hidden, hidden, 5, padding=2 * d, dilation=d) for d in (1, 2, 4, 8)
+        )
+        self.rate_head = nn.Conv1d(hidden, 1, 1)
+        self.atom_head = nn.Conv1d(hidden, num_atoms, 1)
+        nn.init.zeros_(self.atom_head.weight)
+        nn.init.zeros_(self.atom_head.bias)
+        nn.init.zeros_(self.rate_head.weight)
+        nn.init.constant_(self.rate_head.bias, float(torch.logit(torch.tensor(init_rate))))
+        # Start sharp: matching costs differ by O(1) in model units, so the best atom should win clearly.
+        self.log_match_scale = nn.Parameter(torch.tensor(float(math.log(init_match_scale))))
+
+    def forward(self, x: Tensor, valid: Tensor, effective_atoms: Tensor, soft_masks: Tensor) -> Tensor:
+        """``(B, C, L)`` trajectory and ``(B, L)`` validity to ``(B, M, L)`` onset logits."""
+        h = F.gelu(self.inp(torch.cat([x * valid[:, None], valid[:, None].to(x.dtype)], 1)))
+        for block in self.blocks:
+            h = h + F.gelu(block(h))
+        max_len = effective_atoms.shape[-1]
+        # Matching cost of atom j at onset k: mean over its masked steps of ||x[k+s] - dt_j[s]||^2.
+        xw = F.pad(x, (0, max_len - 1)).unfold(-1, max_len, 1)  # (B, C, L, K)
+        vw = F.pad(valid.to(x.dtype), (0, max_len - 1)).unfold(-1, max_len, 1)  # (B, L, K)
+        mw = soft_masks[None, :, None, :] * vw[:, None]  # (B, M, L, K)
+        cost = (
+            torch.einsum("bjks,bcks->bjk", mw, xw**2)
+            - 2 * torch.einsum("bjks,bcks,jcs->bjk", mw, xw, effective_atoms)
+            + torch.einsum("bjks,jcs->bjk", mw, effective_atoms**2)
+        ) / mw.sum(-1).clamp(min=1e-3)
+        score = self.atom_head(h) - self.log_match_scale.exp() * cost
+        log_q = F.logsigmoid(self.rate_head(h)) + torch.log_softmax(score, dim=1)
+        log_q = log_q.clamp(max=-1e-6)
+        return log_q - torch.log1p(-log_q.exp())
+
+    @torch.no_grad()
+    def keep(self, mask: Tensor) -> None:
+        """Keep only the per-atom head rows where ``mask`` is True (atom pruning)."""
+        head = nn.Conv1d(self.atom_head.in_channels, int(mask.sum()), 1).to(self.atom_head.weight)
+        head.weight.copy_(self.atom_head.weight[mask])
+        head.bias.copy_(self.atom_head.bias[mask])
+        self.atom_head = head
+
+
+class PlacementTable(nn.Module):
+    """The paper's per-trajectory free logits ``l_i``, an ``(N, M, L)`` table for small fixed datasets."""
+
+    def __init__(self, num_trajectories: int, num_atoms: int, length: int, init_rate: float = 0.1) -> None:
+        super().__init__()
+        init = float(torch.logit(torch.tensor(init_rate / num_atoms)))
+        self.logits = nn.Parameter(init + 0.01 * torch.randn(num_trajectories, num_atoms, length))
+
+    def forward(self, index: Tensor) -> Tensor:
+        """``(B,)`` trajectory indices to their ``(B, M, L)`` logits."""
+        if index is None:
+            raise ValueError("placement='table' needs the trajectory index of every sample (index=...)")
+        if int(index.max()) >= self.logits.shape[0] or int(index.min()) < 0:
+            raise ValueError(
+                f"trajectory index out of range 0..{self.logits.shape[0] - 1}: the table was built for "
+                f"{self.logits.shape[0]} trajectories"
+            )
+        return self.logits[index]
+
+    @torch.no_grad()
+    def keep(self, mask: Tensor) -> None:
+        self.logits = nn.Parameter(self.logits[:, mask].clone())

@@ -1,0 +1,55 @@
+"""The training loop every entry point shares: AdamW, warm-up then cosine decay, clipping, a bar."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import torch
+from torch import Tensor, nn
+from tqdm.auto import tqdm
+
+LossFn = Callable[[int], tuple[Tensor, dict[str, Tensor]]]
+
+
+def fit(
+    module: nn.Module,
+    loss_fn: LossFn,
+    steps: int,
+    lr: float = 1e-3,
+    weight_decay: float = 1e-4,
+    warmup: int = 100,
+    clip: float = 1.0,
+    progress: bool = True,
+    desc: str = "train",
+) -> list[dict[str, float]]:
+    """Minimise ``loss_fn(step)`` (a per-sample loss and its parts) for ``steps`` steps.
+
+    Returns one dict per step with the mean loss and parts, for plots and tests.
+    """
+    opt = torch.optim.AdamW(module.parameters(), lr=lr, weight_decay=weight_decay)
+    warmup = min(warmup, max(steps // 10, 1))
+
+    def schedule(step: int) -> float:
+        if step < warmup:
+            return (step + 1) / warmup
+        return 0.5 * (1 + math.cos(math.pi * (step - warmup) / max(steps - warmup, 1)))
+
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, schedule)
+    history = []
+    module.train()
+    bar = tqdm(range(steps), desc=desc, disable=not progress, dynamic_ncols=True)
+    for step in bar:
+        loss, parts = loss_fn(step)
+        loss = loss.mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        nn.utils.clip_grad_norm_(module.parameters(), clip)
+        opt.step()
+        sched.step()
+        row = {"loss": float(loss.detach())} | {k: float(v.detach().mean()) for k, v in parts.items()}
+        history.append(row)
+        if step % 20 == 0:
+            bar.set_postfix(loss=f"{row['loss']:.4f}", rec=f"{row.get('psi_rec', float('nan')):.4f}")
+    module.eval()
+    return history

@@ -1,0 +1,78 @@
+"""Synthesis D(R): every owned step is a verbatim column of its atom; the gate and decomposition."""
+
+import pytest
+import torch
+
+from lerobot_sfm.placement import band_to_time, decompose, gate, synthesize, time_to_band
+from lerobot_sfm.primitives import PrimitiveDictionary
+
+
+def reference_owner(events: torch.Tensor, widths: torch.Tensor) -> dict[int, tuple[int, int]]:
+    """Owner of every covered step of one trajectory, by brute force: latest onset, then lowest atom."""
+    m, length = events.shape
+    owner = {}
+    for t in range(length):
+        covering = [(k, j) for j in range(m) for k in range(length) if events[j, k] > 0.5 and k <= t < k + widths[j]]
+        if covering:
+            k, j = max(covering, key=lambda kj: (kj[0], -kj[1]))
+            owner[t] = (j, k)
+    return owner
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_owned_steps_are_verbatim_atom_columns(seed):
+    g = torch.Generator().manual_seed(seed)
+    m, c, k_max, length, b = 1 + seed % 5, 1 + seed % 3, 2 + seed % 6, 12 + seed, 3
+    d = PrimitiveDictionary(m, c, k_max)
+    with torch.no_grad():
+        d.atoms.normal_(generator=g)
+        d.width_logits.normal_(std=2.0, generator=g)
+    events = (torch.rand(b, m, length, generator=g) < 0.15).float()
+    widths = d.integer_widths()
+    atoms = d.effective_atoms()
+    x = synthesize(gate(events, widths, d.length_masks()), atoms)
+    wbar = widths.detach().round().long().tolist()
+    for i in range(b):
+        owner = reference_owner(events[i], wbar)
+        for t in range(length):
+            if t in owner:
+                j, k = owner[t]
+                assert torch.equal(x[i, :, t], atoms[j, :, t - k]), (i, t, j, k)
+            else:
+                assert torch.equal(x[i, :, t], torch.zeros(c)), (i, t)
+
+
+def test_gate_is_one_hot_forward_and_differentiable_backward():
+    d = PrimitiveDictionary(3, 2, 4)
+    logits = torch.randn(2, 3, 10, requires_grad=True)
+    q = torch.sigmoid(logits)
+    events = (q > 0.5).float() + q - q.detach()
+    g = gate(events, d.integer_widths(), d.length_masks())
+    assert set(g.detach().sum((1, 2)).unique().tolist()) <= {0.0, 1.0}  # one owner or none per step
+    synthesize(g, d.effective_atoms()).pow(2).sum().backward()
+    assert logits.grad is not None and logits.grad.abs().sum() > 0
+    assert d.atoms.grad.abs().sum() > 0 and d.width_logits.grad.abs().sum() > 0
+
+
+def test_band_and_time_layouts_are_inverse():
+    band = torch.randn(2, 3, 9, 4)
+    band = band * (torch.arange(9)[:, None] + torch.arange(4)[None] < 9)  # entries past the end are dropped
+    assert torch.equal(time_to_band(band_to_time(band)), band)
+
+
+def test_decompose_lists_the_owning_events():
+    d = PrimitiveDictionary(2, 1, 4)
+    with torch.no_grad():
+        d.width_logits.fill_(10.0)  # every atom has length 4
+    events = torch.zeros(1, 2, 10)
+    events[0, 0, 0] = events[0, 1, 4] = events[0, 0, 6] = 1
+    (evs,) = decompose(gate(events, d.integer_widths(), d.length_masks()), d.integer_widths())
+    assert [(e.atom, e.onset, e.length, e.owned) for e in evs] == [(0, 0, 4, 4), (1, 4, 4, 2), (0, 6, 4, 4)]
+
+
+def test_integer_widths_are_straight_through():
+    d = PrimitiveDictionary(4, 2, 8)
+    w = d.integer_widths()
+    assert torch.equal(w.detach(), w.detach().round())
+    w.sum().backward()
+    assert d.width_logits.grad.abs().min() > 0
