@@ -137,11 +137,19 @@ def guided(velocity: Callable[[Tensor, Tensor, bool], Tensor], scale: float) -> 
     return lambda z, t: velocity(z, t, True) + scale * (velocity(z, t, False) - velocity(z, t, True))
 
 
-def integrate(velocity: VelocityFn, z0: Tensor, steps: int, method: str = "euler") -> Tensor:
+def integrate(
+    velocity: VelocityFn,
+    z0: Tensor,
+    steps: int,
+    method: str = "euler",
+    project: Callable[[Tensor, float], Tensor] | None = None,
+) -> Tensor:
     """Solve ``dZ/dt = v(Z, t)`` from ``t = 0`` to ``1`` with ``steps`` uniform steps.
 
     ``euler`` costs one network call a step; ``heun`` (second order, trapezoidal) two.
     One Euler step is exactly the endpoint prediction ``R_flow`` at ``t = 0``.
+    ``project(z, t)``, applied after every step, puts known parts of ``Z`` back on their path
+    (conditioning by replacement, as for inpainting).
     """
     if steps < 1:
         raise ValueError(f"steps must be >= 1, got {steps}")
@@ -154,4 +162,6 @@ def integrate(velocity: VelocityFn, z0: Tensor, steps: int, method: str = "euler
         if method == "heun":
             v = 0.5 * (v + velocity(z + dt * v, t + dt))
         z = z + dt * v
+        if project is not None:
+            z = project(z, (i + 1) * dt)
     return z

@@ -99,17 +99,31 @@ class Forecaster:
         return fit(self.model, loss_fn, steps, lr=lr, progress=progress, desc="sfm")
 
     @torch.no_grad()
-    def predict(self, observed: Tensor, num_samples: int = 1, deterministic: bool = False, **sampling) -> Tensor:
+    def predict(
+        self,
+        observed: Tensor,
+        num_samples: int = 1,
+        deterministic: bool = False,
+        anchor_prefix: bool = True,
+        **sampling,
+    ) -> Tensor:
         """Future paths ``(B, num_samples, C, T_pred)`` from observed prefixes ``(B, C, T_obs)``.
 
-        ``deterministic`` integrates from ``Z_0 = 0`` (one sample: the flow's mode).
+        ``deterministic`` integrates from ``Z_0 = 0``. ``anchor_prefix`` fixes the onsets of the
+        observed part to the events the dictionary side finds there, so the flow only places the
+        events of the future around them (the prefix anchors the placement).
         """
         self._check(observed, self.obs_len, "observed prefix")
         if self.scale is None:
             raise ValueError("the forecaster is not fitted: call fit() first (its frame scale is unknown)")
         self.model.eval()
         padded = torch.cat([observed, observed[..., -1:].expand(-1, -1, self.pred_len)], dim=-1)
-        y, _, cond = self.encode(padded)
+        y, valid, cond = self.encode(padded)
+        if anchor_prefix:
+            valid[:, self.obs_len :] = False
+            sampling["known"] = self.model.infer_placement(y, valid, sample=False)
+            steps = torch.arange(self.config.length)
+            sampling["known_mask"] = (steps < self.obs_len)[None, None].expand(len(y), 1, -1)
         if deterministic:
             shape = (observed.shape[0] * num_samples, self.model.dictionary.num_atoms, self.config.length)
             sampling["noise"] = torch.zeros(shape)

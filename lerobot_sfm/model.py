@@ -150,8 +150,18 @@ class SFMModel(nn.Module):
         )
 
     # ----------------------------------------------------------------------------- input checks
-    def check_inputs(self, x: Tensor | None = None, valid: Tensor | None = None, cond: Tensor | None = None) -> None:
-        """Raise ``ValueError`` naming the problem for a trajectory batch of the wrong kind."""
+    def check_inputs(
+        self,
+        x: Tensor | None = None,
+        valid: Tensor | None = None,
+        cond: Tensor | None = None,
+        any_length: bool = False,
+    ) -> None:
+        """Raise ``ValueError`` naming the problem for a trajectory batch of the wrong kind.
+
+        ``any_length`` accepts any timeline of at least ``max_atom_len`` steps: the dictionary side
+        (placement encoder, synthesis) is convolutional in time; only the flow is tied to ``length``.
+        """
         c = self.config
         if x is not None:
             if x.dim() != 3:
@@ -164,7 +174,12 @@ class SFMModel(nn.Module):
                     f"trajectories have {x.shape[1]} coordinates but the dictionary composes {c.channels}: "
                     f"build the model with channels={x.shape[1]} or select the matching features"
                 )
-            if x.shape[2] != c.length:
+            if any_length and x.shape[2] < c.max_atom_len:
+                raise ValueError(
+                    f"trajectories have {x.shape[2]} steps, fewer than the longest atom (max_atom_len="
+                    f"{c.max_atom_len}); pad them or use a dictionary of shorter atoms"
+                )
+            if not any_length and x.shape[2] != c.length:
                 raise ValueError(
                     f"trajectories have {x.shape[2]} steps but the timeline is length={c.length}; pad "
                     f"shorter ones and pass a validity mask"
@@ -196,8 +211,8 @@ class SFMModel(nn.Module):
     def infer_placement(
         self, x: Tensor, valid: Tensor | None = None, index: Tensor | None = None, sample: bool | None = None
     ) -> Tensor:
-        """``R_dec``: binary straight-through onsets ``(B, M, L)`` that explain ``x``."""
-        self.check_inputs(x, valid)
+        """``R_dec``: binary straight-through onsets ``(B, M, L)`` that explain ``x`` (any ``L >= K``)."""
+        self.check_inputs(x, valid, any_length=self.config.placement == "encoder")
         valid = torch.ones(x.shape[0], x.shape[2], dtype=torch.bool, device=x.device) if valid is None else valid
         sample = self.training if sample is None else sample
         logits = self.placement_logits(x, valid, index)
@@ -280,11 +295,15 @@ class SFMModel(nn.Module):
         guidance: float | None = None,
         valid_len: Tensor | None = None,
         batch_size: int | None = None,
+        known: Tensor | None = None,
+        known_mask: Tensor | None = None,
     ) -> Tensor:
         """Binary placements ``(B * num_samples, M, L)`` integrated from noise, thresholded at 0.5.
 
         ``noise`` ``(B * num_samples, M, L)`` fixes ``Z_0`` (zeros: the deterministic sample);
-        samples of one context are consecutive rows.
+        samples of one context are consecutive rows. ``known`` ``(B, M, L)`` placements with
+        ``known_mask`` ``(B, 1, L)`` fix those onset columns (for instance the events that explain
+        an observed prefix); the flow fills in the rest around them.
         """
         c = self.config
         self.check_inputs(cond=cond)
@@ -307,8 +326,17 @@ class SFMModel(nn.Module):
         def velocity(z: Tensor, t: Tensor, use_null: bool) -> Tensor:
             return self.velocity_field(z, t, h, null if use_null else None, valid_len)
 
+        project = None
+        if known is not None:
+            known = known.repeat_interleave(num_samples, dim=0)
+            keep = known_mask.to(noise.dtype).repeat_interleave(num_samples, dim=0)
+
+            def project(z: Tensor, t: float) -> Tensor:
+                return keep * ((1 - t) * noise + t * known) + (1 - keep) * z
+
         scale = c.guidance if guidance is None else guidance
-        z1 = integrate(guided(velocity, scale if h is not None else 1.0), noise, steps or c.sample_steps, sampler or c.sampler)
+        fn = guided(velocity, scale if h is not None else 1.0)
+        z1 = integrate(fn, noise, steps or c.sample_steps, sampler or c.sampler, project)
         return (z1 > 0.5).to(noise.dtype) * onsets
 
     @torch.no_grad()

@@ -1,0 +1,56 @@
+"""The ``sfm`` command: ``sfm demo`` (the main job) and ``sfm plot`` (pictures of a library)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from dataclasses import fields
+
+
+def _demo(args: argparse.Namespace) -> int:
+    from .demo import DemoConfig, run, table
+
+    overrides = {f.name: getattr(args, f.name) for f in fields(DemoConfig) if getattr(args, f.name, None) is not None}
+    result = run(args.out, DemoConfig(**overrides), progress=not args.no_progress)
+    print(f"\nLASA handwriting, {result['test_windows']} held-out windows "
+          f"({result['train_windows']} training windows, {result['train_seconds']:.0f} s of training):\n")
+    print(table(result))
+    print(f"\nwrote {args.out}/library/ (safetensors + JSON), library.png, decomposition.png, forecasts.png, metrics.json")
+    return 0
+
+
+def _plot(args: argparse.Namespace) -> int:
+    from .library import load_library
+    from .viz import plot_library
+
+    lib = load_library(args.library)
+    path = plot_library(lib.effective_atoms, lib.integer_widths, args.out, lib.frame, lib.usage)
+    print(f"wrote {path}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="sfm", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+    demo = sub.add_parser("demo", help="fit a primitive library on LASA handwriting and forecast held-out demos")
+    demo.add_argument("--out", default="outputs/demo", help="output directory")
+    demo.add_argument("--steps", type=int, help="training steps")
+    demo.add_argument("--num-atoms", dest="num_atoms", type=int, help="dictionary size M")
+    demo.add_argument("--frame", choices=["position", "displacement"])
+    demo.add_argument("--seed", type=int)
+    demo.add_argument("--no-progress", action="store_true", help="no progress bar")
+    demo.set_defaults(func=_demo)
+    plot = sub.add_parser("plot", help="draw a primitive library (a directory or a Hub repo id)")
+    plot.add_argument("library")
+    plot.add_argument("--out", default="library.png")
+    plot.set_defaults(func=_plot)
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except ValueError as err:  # bad input: say what is wrong, no traceback
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,66 @@
+"""Metrics, frames and windows."""
+
+import math
+
+import pytest
+import torch
+
+from lerobot_sfm.data.windows import make_windows, split_tracks
+from lerobot_sfm.forecast import constant_velocity
+from lerobot_sfm.frames import frame_scale, from_frame, to_frame
+from lerobot_sfm.metrics import ade, fde, fde_ade_ratio, histogram_edges, jsd, min_ade, min_fde, occupancy_histogram
+
+
+def test_ade_fde_on_a_known_case():
+    truth = torch.zeros(1, 2, 4)
+    pred = torch.tensor([[[0.0, 3.0, 0.0, 3.0], [0.0, 4.0, 0.0, 4.0]]])  # errors 0, 5, 0, 5
+    assert float(ade(pred, truth)) == 2.5 and float(fde(pred, truth)) == 5.0
+    assert fde_ade_ratio(5.0, 2.5) == 2.0
+
+
+def test_best_of_k_takes_ade_and_fde_minima_separately():
+    truth = torch.zeros(1, 2, 2)
+    a = torch.tensor([[0.0, 10.0], [0.0, 0.0]])  # ADE 5, FDE 10
+    b = torch.tensor([[4.0, 4.0], [0.0, 0.0]])  # ADE 4, FDE 4... make FDE lower on a different sample
+    c = torch.tensor([[6.0, 1.0], [0.0, 0.0]])  # ADE 3.5, FDE 1
+    samples = torch.stack([a, b, c])[None]
+    assert float(min_ade(samples, truth)) == 3.5 and float(min_fde(samples, truth)) == 1.0
+    b2 = torch.tensor([[1.0, 5.0], [0.0, 0.0]])  # ADE 3, FDE 5: the minima now come from different samples
+    samples = torch.stack([a, b2, c])[None]
+    assert float(min_ade(samples, truth)) == 3.0 and float(min_fde(samples, truth)) == 1.0
+
+
+def test_jsd_is_zero_for_equal_and_ln2_for_disjoint_histograms():
+    x = torch.randn(20, 2, 10).cumsum(-1)
+    valid = torch.ones(20, 10, dtype=torch.bool)
+    edges = histogram_edges(x, valid, bins=8)
+    h = occupancy_histogram(x, valid, edges)
+    assert jsd(h, h) == pytest.approx(0.0, abs=1e-12)
+    p, q = torch.tensor([1.0, 0.0]), torch.tensor([0.0, 1.0])
+    assert jsd(p, q) == pytest.approx(math.log(2))
+
+
+@pytest.mark.parametrize("frame", ["position", "displacement"])
+def test_frames_round_trip(frame):
+    x = torch.randn(3, 2, 20).cumsum(-1)
+    scale = frame_scale(x, 7, frame)
+    y, valid = to_frame(x, 7, frame, scale)
+    back = from_frame(y, x[..., 7], 7, frame, scale)
+    torch.testing.assert_close(back, x, rtol=1e-5, atol=1e-4)
+    assert valid[:, 0].all() == (frame == "position")
+
+
+def test_constant_velocity_extends_the_last_step():
+    obs = torch.tensor([[[0.0, 1.0, 2.0], [0.0, 0.0, 1.0]]])
+    assert torch.equal(constant_velocity(obs, 2), torch.tensor([[[3.0, 4.0], [2.0, 3.0]]]))
+
+
+def test_windows_respect_contiguity_and_splits_cover_every_track():
+    track = torch.arange(10.0)[None]
+    times = torch.tensor([0, 10, 20, 30, 40, 60, 70, 80, 90, 100.0])  # a gap between 40 and 60
+    w, owner = make_windows([track], 3, 1, times=[times], time_step=10)
+    assert w.shape == (6, 1, 3) and (owner == 0).all()  # the two windows across the gap are dropped
+    parts = split_tracks(10, (0.8, 0.1, 0.1), seed=0)
+    assert sorted(torch.cat(parts).tolist()) == list(range(10)) and [len(p) for p in parts] == [8, 1, 1]
+    with pytest.raises(ValueError, match="no track has"):
+        make_windows([track], 30)

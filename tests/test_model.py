@@ -1,0 +1,171 @@
+"""The joint model: gradients reach every part, sampling, pruning, determinism and bad input."""
+
+import pytest
+import torch
+
+from lerobot_sfm.model import SFMModel, SFMModelConfig
+
+
+def small_model(**kw) -> SFMModel:
+    cfg = dict(channels=2, length=16, num_atoms=8, max_atom_len=6, cond_dim=4, dim=32, depth=1, heads=2)
+    cfg.update(kw)
+    return SFMModel(SFMModelConfig(**cfg))
+
+
+def batch(b=6, length=16, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    x = torch.randn(b, 2, length, generator=g).cumsum(-1) * 0.3
+    return x, torch.randn(b, 4, generator=g)
+
+
+def test_joint_loss_sends_finite_nonzero_gradients_everywhere():
+    torch.manual_seed(0)
+    model = small_model(init_rate=0.3)
+    x, cond = batch()
+    model.dictionary.init_from_segments(x)
+    loss, parts = model.loss(x, cond=cond)
+    assert loss.shape == (6,) and torch.isfinite(loss).all()
+    loss.mean().backward()
+    groups = {
+        "atoms": [model.dictionary.atoms],
+        "widths": [model.dictionary.width_logits],
+        "placement encoder": list(model.placement.parameters()),
+        "velocity network": list(model.velocity.parameters()),
+    }
+    for name, params in groups.items():
+        grads = [p.grad for p in params if p.grad is not None]
+        assert grads, f"no gradient reached the {name}"
+        assert all(torch.isfinite(g).all() for g in grads), name
+        assert sum(float(g.abs().sum()) for g in grads) > 0, f"zero gradient for the {name}"
+    assert {"psi_rec", "psi_sparse", "psi_prim", "psi_geo", "flow", "psi_flow"} <= set(parts)
+    # AdaLN-zero blocks and a zero head start as the identity: the context is felt after a few updates.
+    opt = torch.optim.SGD(model.parameters(), lr=0.1)
+    for _ in range(3):
+        opt.step()
+        model.zero_grad()
+        model.loss(x, cond=cond)[0].mean().backward()
+    assert sum(float(p.grad.abs().sum()) for p in model.context_encoder.parameters()) > 0
+
+
+def test_detached_target_stops_flow_gradient_into_the_dictionary_side():
+    torch.manual_seed(0)
+    x, cond = batch()
+    grads = {}
+    for detach in (False, True):
+        torch.manual_seed(1)
+        model = small_model(detach_target=detach, init_rate=0.3)
+        _, parts = model.loss(x, cond=cond)
+        parts["flow"].mean().backward()
+        grads[detach] = sum(float(p.grad.abs().sum()) for p in model.placement.parameters() if p.grad is not None)
+    assert grads[False] > 0 and grads[True] == 0
+
+
+def test_table_placement_is_the_per_trajectory_option():
+    model = small_model(placement="table", num_trajectories=6)
+    x, cond = batch()
+    loss, _ = model.loss(x, cond=cond, index=torch.arange(6))
+    loss.mean().backward()
+    assert model.placement.logits.grad.abs().sum() > 0
+    with pytest.raises(ValueError, match="index"):
+        model.loss(x, cond=cond)
+
+
+@pytest.mark.parametrize("sampler", ["euler", "heun"])
+def test_sampling_gives_binary_placements_and_real_compositions(sampler):
+    model = small_model(sampler=sampler).eval()
+    _, cond = batch(3)
+    events = model.sample_placement(cond, num_samples=4, steps=3)
+    assert events.shape == (12, 8, 16) and set(events.unique().tolist()) <= {0.0, 1.0}
+    samples = model.generate(cond, num_samples=4, steps=3)
+    assert samples.shape == (3, 4, 2, 16)
+
+
+def test_fixed_noise_gives_identical_samples():
+    model = small_model().eval()
+    _, cond = batch(2)
+    noise = torch.randn(4, 8, 16)
+    a = model.generate(cond, 2, noise=noise)
+    b = model.generate(cond, 2, noise=noise.clone())
+    assert torch.equal(a, b)
+
+
+def test_unconditional_generation_respects_the_sampled_length():
+    model = small_model(cond_dim=0).eval()
+    lengths = torch.tensor([5.0, 9.0, 16.0])
+    events = model.sample_placement(None, num_samples=1, batch_size=3, valid_len=lengths, noise=torch.ones(3, 8, 16))
+    for row, n in zip(events, lengths.long(), strict=True):
+        assert row[:, n:].sum() == 0 and row[:, :n].sum() > 0
+
+
+def test_pruning_removes_unused_atoms_and_the_model_still_runs():
+    torch.manual_seed(0)
+    model = small_model()
+    x, cond = batch()
+    usage = torch.zeros(8)
+    usage[[1, 4, 6]] = torch.tensor([5.0, 3.0, 2.0])
+    keep = model.prune(usage, min_fraction=0.0)
+    assert keep.tolist() == [False, True, False, False, True, False, True, False]
+    assert model.dictionary.num_atoms == 3
+    loss, _ = model.loss(x, cond=cond)
+    loss.mean().backward()
+    assert model.eval().sample_placement(cond, steps=2).shape == (6, 3, 16)
+
+
+def test_atom_usage_counts_owned_steps():
+    model = small_model(init_rate=0.5)
+    x, _ = batch()
+    usage = model.atom_usage(x)
+    assert usage.shape == (8,) and usage.sum() <= 6 * 16
+
+
+def test_decompose_events_reconstruct_the_synthesis():
+    model = small_model()
+    events = torch.zeros(1, 8, 16)
+    events[0, 2, 0] = events[0, 5, 7] = 1
+    x, _ = model.compose(events)
+    (evs,) = model.decompose(events)
+    atoms = model.dictionary.effective_atoms()
+    rebuilt = torch.zeros(2, 16)
+    for e in evs:
+        span = slice(e.onset, e.onset + e.owned)
+        rebuilt[:, span] = atoms[e.atom, :, : e.owned]
+    assert torch.equal(rebuilt, x[0].detach())
+
+
+@pytest.mark.parametrize(
+    "make, match",
+    [
+        (lambda x: x.clone().index_fill_(2, torch.tensor([3]), float("nan")), "NaN or inf"),
+        (lambda x: x.clone().index_fill_(2, torch.tensor([3]), float("inf")), "NaN or inf"),
+        (lambda x: x[0], "rank"),
+        (lambda x: torch.cat([x, x[:, :1]], 1), "3 coordinates but the dictionary composes 2"),
+        (lambda x: x[..., :10], "10 steps but the timeline is length=16"),
+    ],
+)
+def test_bad_trajectories_raise_value_errors_naming_the_problem(make, match):
+    model = small_model()
+    x, cond = batch()
+    with pytest.raises(ValueError, match=match):
+        model.loss(make(x), cond=cond)
+
+
+def test_bad_config_and_context_raise_value_errors():
+    with pytest.raises(ValueError, match="shorter than the longest atom"):
+        SFMModelConfig(channels=2, length=8, max_atom_len=12)
+    model = small_model()
+    x, cond = batch()
+    with pytest.raises(ValueError, match="context must be"):
+        model.loss(x, cond=cond[:, :3])
+    with pytest.raises(ValueError, match="context holds NaN"):
+        model.loss(x, cond=cond.clone().fill_(float("nan")))
+
+
+def test_same_seed_same_loss_and_samples():
+    x, cond = batch()
+    out = []
+    for _ in range(2):
+        torch.manual_seed(123)
+        model = small_model()
+        loss, _ = model.loss(x, cond=cond)
+        out.append((loss.detach(), model.eval().generate(cond, 2)))
+    assert torch.equal(out[0][0], out[1][0]) and torch.equal(out[0][1], out[1][1])

@@ -1,0 +1,348 @@
+"""The LeRobot plugin: the policy API in process, and lerobot-train / lerobot-eval end to end."""
+
+import json
+import os
+import subprocess
+from pathlib import Path
+
+import pytest
+import torch
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+from lerobot.configs import PreTrainedConfig  # noqa: E402
+from lerobot.configs.types import FeatureType, PolicyFeature  # noqa: E402
+from lerobot_policy_sfm import SFMConfig, SFMPolicy, make_sfm_pre_post_processors  # noqa: E402
+from test_pusht_data import REPO_ID, hf_env, pixels_dataset, state_dataset  # noqa: E402
+
+from lerobot_sfm.placement import Event  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+BIN = REPO / ".venv" / "bin"
+SMALL = dict(
+    num_atoms=8, max_atom_len=4, dim=32, depth=1, heads=2, context_hidden=32, chunk_size=8, n_action_steps=4
+)
+SMALL_CLI = [f"--policy.{k}={v}" for k, v in SMALL.items()]
+
+
+@pytest.fixture(scope="session")
+def pusht_dataset(tmp_path_factory) -> Path:
+    """The converted 10-episode dataset, shared on disk with test_pusht_data."""
+    return state_dataset(tmp_path_factory.getbasetemp())
+
+
+@pytest.fixture(scope="session")
+def pusht_pixels_dataset(tmp_path_factory) -> Path:
+    return pixels_dataset(tmp_path_factory.getbasetemp())
+
+
+def features(state=True, env=True, image=False, action=True):
+    inputs = {}
+    if state:
+        inputs["observation.state"] = PolicyFeature(FeatureType.STATE, (2,))
+    if env:
+        inputs["observation.environment_state"] = PolicyFeature(FeatureType.ENV, (16,))
+    if image:
+        inputs["observation.image"] = PolicyFeature(FeatureType.VISUAL, (3, 32, 32))
+    outputs = {"action": PolicyFeature(FeatureType.ACTION, (2,))} if action else {}
+    return dict(input_features=inputs, output_features=outputs)
+
+
+def make_policy(**kw) -> SFMPolicy:
+    torch.manual_seed(0)
+    feats = features(**{k: kw.pop(k) for k in ("state", "env", "image", "action") if k in kw})
+    return SFMPolicy(SFMConfig(device="cpu", **SMALL, **feats, **kw))
+
+
+def train_batch(b=4, n_obs=2, chunk=8, image=False, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    batch = {
+        "observation.state": torch.rand(b, n_obs, 2, generator=g) * 2 - 1,
+        "observation.environment_state": torch.rand(b, n_obs, 16, generator=g) * 2 - 1,
+        "action": (torch.rand(b, chunk, 2, generator=g) * 0.2).cumsum(1) - 0.5,
+        "action_is_pad": torch.zeros(b, chunk, dtype=torch.bool),
+    }
+    batch["action_is_pad"][0, -2:] = True
+    if image:
+        batch["observation.image"] = torch.rand(b, n_obs, 3, 32, 32, generator=g)
+    return batch
+
+
+def observation(batch, i=-1):
+    return {k: v[:, i] for k, v in batch.items() if k.startswith("observation.")}
+
+
+# ---------------------------------------------------------------------------------- config
+
+
+def test_config_defaults_and_delta_indices():
+    cfg = SFMConfig(device="cpu")
+    assert (cfg.n_obs_steps, cfg.chunk_size, cfg.n_action_steps, cfg.num_atoms, cfg.max_atom_len) == (
+        2,
+        16,
+        8,
+        64,
+        8,
+    )
+    assert cfg.energy_weights == dict(sparse=1.0, prim=0.01, geo=0.01, eta=0.1, rho=0.1, tau=0.1)
+    assert cfg.observation_delta_indices == [-1, 0] and cfg.action_delta_indices == list(range(16))
+    assert cfg.reward_delta_indices is None
+    assert cfg.get_optimizer_preset().lr == 1e-3 and cfg.get_optimizer_preset().weight_decay == 1e-4
+    assert type(cfg.get_scheduler_preset()).__name__ == "CosineDecayWithWarmupSchedulerConfig"
+    assert set(cfg.normalization_mapping) == {"VISUAL", "STATE", "ENV", "ACTION"}
+    assert PreTrainedConfig.get_choice_class("sfm") is SFMConfig
+
+
+@pytest.mark.parametrize(
+    "kw, match",
+    [
+        (dict(n_action_steps=17), "n_action_steps"),
+        (dict(max_atom_len=20), "max_atom_len"),
+        (dict(action_frame="x"), "action_frame"),
+    ],
+)
+def test_config_rejects_bad_values(kw, match):
+    with pytest.raises(ValueError, match=match):
+        SFMConfig(device="cpu", **kw)
+
+
+@pytest.mark.parametrize(
+    "kw, match",
+    [(dict(action=False), "'action' output feature"), (dict(state=False, env=False), "observation.state")],
+)
+def test_missing_feature_is_named(kw, match):
+    with pytest.raises(ValueError, match=match):
+        make_policy(**kw)
+
+
+def test_dataset_lacking_observations_gives_clear_error(tmp_path):
+    """make_policy on a dataset with actions but no usable observation names what to add."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.policies.factory import make_policy as lerobot_make_policy
+
+    spec = {
+        "observation.velocity": {"dtype": "float32", "shape": (2,), "names": None},
+        "action": {"dtype": "float32", "shape": (2,), "names": None},
+    }
+    ds = LeRobotDataset.create("local/bad", fps=10, features=spec, root=tmp_path / "bad", use_videos=False)
+    for _ in range(3):
+        ds.add_frame(
+            {"observation.velocity": torch.zeros(2).numpy(), "action": torch.zeros(2).numpy(), "task": "t"}
+        )
+    ds.save_episode()
+    ds.finalize()
+    with pytest.raises(ValueError, match="observation.state.*observation.environment_state"):
+        lerobot_make_policy(SFMConfig(device="cpu", **SMALL), ds_meta=ds.meta)
+
+
+# ---------------------------------------------------------------------------------- policy API
+
+
+def test_forward_reports_loss_and_energy_terms():
+    policy = make_policy()
+    policy.train()
+    assert not bool(policy.atoms_initialized)
+    loss, info = policy.forward(train_batch())
+    assert loss.dim() == 0 and torch.isfinite(loss)
+    assert bool(policy.atoms_initialized), "atoms are seeded from the first training batch"
+    assert {"psi_dec", "flow", "psi_flow", "events"} <= set(info)
+    assert any(k.startswith("psi_") and k not in ("psi_dec", "psi_flow") for k in info)
+    assert all(isinstance(v, float) for v in info.values())
+    loss.backward()
+    per_sample, _ = policy.forward(train_batch(), reduction="none")
+    assert per_sample.shape == (4,)
+    assert "atoms_initialized" in policy.state_dict()
+    assert list(policy.get_optim_params())
+
+
+def test_predict_chunk_and_select_action_queue():
+    policy = make_policy()
+    policy.eval()
+    batch = train_batch()
+    chunk = policy.predict_action_chunk(observation(batch) | {}, noise=torch.zeros(4, 8, 8))
+    assert chunk.shape == (4, 8, 2) and torch.isfinite(chunk).all()
+    assert len(policy.last_events) == 4 and all(isinstance(e, Event) for ev in policy.last_events for e in ev)
+    policy.reset()
+    calls = []
+    original = policy.predict_action_chunk
+    policy.predict_action_chunk = lambda b, noise=None: calls.append(1) or original(b, noise=noise)
+    actions = [policy.select_action(observation(batch)) for _ in range(6)]
+    assert all(a.shape == (4, 2) for a in actions)
+    assert len(calls) == 2, "a new chunk every n_action_steps (4) calls"
+
+
+def test_relative_frame_round_trips():
+    policy = make_policy()
+    assert policy.config.relative_actions
+    batch = train_batch()
+    x = policy._to_model_frame(batch["action"], batch)
+    assert x.shape == (4, 2, 8)
+    torch.testing.assert_close(policy._from_model_frame(x, batch), batch["action"])
+    assert not make_policy(action_frame="absolute").config.relative_actions
+
+
+def test_image_policy_trains_and_predicts():
+    policy = make_policy(image=True)
+    policy.train()
+    loss, _ = policy.forward(train_batch(image=True))
+    loss.backward()
+    assert policy.image_encoder.proj.weight.grad is not None
+    policy.eval()
+    assert policy.predict_action_chunk(observation(train_batch(image=True))).shape == (4, 8, 2)
+
+
+def test_nan_observation_raises_value_error():
+    policy = make_policy()
+    policy.eval()
+    obs = observation(train_batch())
+    obs["observation.environment_state"][1, 3] = float("nan")
+    with pytest.raises(ValueError, match="observation.environment_state.*NaN"):
+        policy.select_action(obs)
+    batch = train_batch()
+    batch["observation.state"][0, 0, 0] = float("nan")
+    policy.train()
+    with pytest.raises(ValueError, match="observation.state"):
+        policy.forward(batch)
+
+
+def test_save_and_load_give_identical_actions(tmp_path):
+    policy = make_policy()
+    policy.train()
+    policy.forward(train_batch())  # seeds the atoms
+    policy.eval()
+    policy.save_pretrained(tmp_path / "ckpt")
+    loaded = SFMPolicy.from_pretrained(tmp_path / "ckpt")
+    assert bool(loaded.atoms_initialized)
+    obs = observation(train_batch(seed=1))
+    for noise in (torch.zeros(4, 8, 8), torch.randn(4, 8, 8, generator=torch.Generator().manual_seed(3))):
+        torch.testing.assert_close(
+            loaded.predict_action_chunk(obs, noise=noise), policy.predict_action_chunk(obs, noise=noise)
+        )
+    assert loaded.last_events == policy.last_events
+
+
+def test_missing_or_truncated_weights_give_clear_errors(tmp_path):
+    policy = make_policy()
+    policy.save_pretrained(tmp_path / "ckpt")
+    weights = tmp_path / "ckpt" / "model.safetensors"
+    data = weights.read_bytes()
+    weights.write_bytes(data[: len(data) // 2])
+    with pytest.raises(ValueError, match="truncated"):
+        SFMPolicy.from_pretrained(tmp_path / "ckpt")
+    weights.unlink()
+    with pytest.raises(FileNotFoundError, match="model.safetensors is missing"):
+        SFMPolicy.from_pretrained(tmp_path / "ckpt")
+
+
+def test_processors_use_lerobot_step_names():
+    cfg = SFMConfig(device="cpu", **SMALL, **features())
+    stats = {
+        k: {"min": torch.zeros(ft.shape), "max": torch.ones(ft.shape)}
+        for k, ft in {**cfg.input_features, **cfg.output_features}.items()
+    }
+    pre, post = make_sfm_pre_post_processors(cfg, dataset_stats=stats)
+    assert pre.name == "policy_preprocessor" and post.name == "policy_postprocessor"
+    names = [type(s).__name__ for s in pre.steps]
+    assert names[-1] == "NormalizerProcessorStep" and "AddBatchDimensionProcessorStep" in names
+    assert type(post.steps[0]).__name__ == "UnnormalizerProcessorStep"
+
+
+# ---------------------------------------------------------------------------------- end to end
+
+
+def run(cmd: list[str], tmp: Path, timeout: int = 300) -> subprocess.CompletedProcess:
+    out = subprocess.run(cmd, env=hf_env(tmp), capture_output=True, text=True, timeout=timeout, cwd=REPO)
+    assert out.returncode == 0, f"{' '.join(cmd)}\n{out.stdout[-2000:]}\n{out.stderr[-4000:]}"
+    return out
+
+
+def train_cmd(dataset: Path, out: Path, steps: int, *extra: str) -> list[str]:
+    return [
+        str(BIN / "lerobot-train"),
+        f"--dataset.repo_id={REPO_ID}",
+        f"--dataset.root={dataset}",
+        f"--steps={steps}",
+        "--batch_size=8",
+        "--num_workers=0",
+        "--policy.device=cpu",
+        "--save_freq=2",
+        "--log_freq=1",
+        f"--output_dir={out}",
+        "--policy.push_to_hub=false",
+        "--wandb.enable=false",
+        *extra,
+    ]
+
+
+@pytest.mark.slow
+def test_train_resume_and_eval(pusht_dataset, tmp_path):
+    out = tmp_path / "train"
+    log = run(train_cmd(pusht_dataset, out, 4, "--policy.type=sfm", *SMALL_CLI), tmp_path)
+    assert "psi_sparse" in log.stdout + log.stderr, "energy terms appear in the training log"
+    ckpt = out / "checkpoints" / "000002" / "pretrained_model"
+    assert (ckpt / "model.safetensors").is_file() and (out / "checkpoints" / "000004").is_dir()
+
+    run(
+        [
+            str(BIN / "lerobot-train"),
+            "--resume=true",
+            f"--config_path={ckpt / 'train_config.json'}",
+            "--steps=6",
+        ],
+        tmp_path,
+    )
+    state = json.loads((out / "checkpoints" / "000006" / "training_state" / "training_step.json").read_text())
+    assert state["step"] == 6
+
+    eval_dir = tmp_path / "eval"
+    run(
+        eval_cmd(out / "checkpoints" / "last" / "pretrained_model", "environment_state_agent_pos", eval_dir),
+        tmp_path,
+    )
+    info = json.loads((eval_dir / "eval_info.json").read_text())
+    assert info["overall"]["n_episodes"] == 1
+
+
+def eval_cmd(policy: Path, obs_type: str, out: Path) -> list[str]:
+    return [
+        str(BIN / "lerobot-eval"),
+        f"--policy.path={policy}",
+        "--env.type=pusht",
+        f"--env.obs_type={obs_type}",
+        "--env.episode_length=20",
+        "--eval.n_episodes=1",
+        "--eval.batch_size=1",
+        "--eval.use_async_envs=false",
+        "--policy.device=cpu",
+        f"--output_dir={out}",
+    ]
+
+
+@pytest.mark.slow
+def test_pixel_policy_trains_and_evaluates(pusht_pixels_dataset, tmp_path):
+    """A ResNet-18 (random init) context from observation.image, evaluated on obs_type=pixels_agent_pos."""
+    out = tmp_path / "train"
+    run(train_cmd(pusht_pixels_dataset, out, 2, "--policy.type=sfm", *SMALL_CLI, "--batch_size=4"), tmp_path)
+    policy = out / "checkpoints" / "last" / "pretrained_model"
+    config = json.loads((policy / "config.json").read_text())
+    assert set(config["input_features"]) == {"observation.state", "observation.image"}
+    run(eval_cmd(policy, "pixels_agent_pos", tmp_path / "eval"), tmp_path)
+    assert (tmp_path / "eval" / "eval_info.json").is_file()
+
+
+@pytest.mark.slow
+def test_config_file_trains_with_streaming(pusht_dataset, tmp_path):
+    """configs/pusht_sfm.json drives lerobot-train; streaming from a local root needs num_workers >= 1
+    on lerobot 0.6.1 (it shards the stream into num_workers pieces, so 0 workers yield no data)."""
+    out = tmp_path / "stream"
+    cmd = train_cmd(
+        pusht_dataset,
+        out,
+        2,
+        f"--config_path={REPO / 'configs' / 'pusht_sfm.json'}",
+        "--dataset.streaming=true",
+        *SMALL_CLI,
+    )
+    cmd[cmd.index("--num_workers=0")] = "--num_workers=1"
+    run(cmd, tmp_path)
+    assert (out / "checkpoints" / "000002" / "pretrained_model" / "model.safetensors").is_file()
