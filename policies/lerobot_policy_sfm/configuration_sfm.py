@@ -1,0 +1,205 @@
+"""Configuration of the SFM policy: every knob, its default, and the feature checks."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from lerobot.configs import NormalizationMode, PreTrainedConfig
+from lerobot.optim.optimizers import AdamWConfig
+from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
+from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
+
+ACTION_FRAMES = ("relative", "absolute")
+
+
+@PreTrainedConfig.register_subclass("sfm")
+@dataclass
+class SFMConfig(PreTrainedConfig):
+    """Sparse Compositional Flow Matching as a LeRobot policy.
+
+    An action chunk is a trajectory of ``chunk_size`` steps of the ``A`` action coordinates; the
+    model composes it from a learned dictionary of motion primitives, placed by a flow conditioned
+    on the last ``n_obs_steps`` observations.
+
+    Inputs: an ``action`` output feature, and at least one of ``observation.state``,
+    ``observation.environment_state`` or an image feature (``observation.image*``).
+
+    Args:
+        n_obs_steps: observations stacked into the context: the current step and ``n_obs_steps - 1``
+            before it. Default 2.
+        chunk_size: actions predicted per call, from the current step on; the timeline ``L`` of the
+            model. Default 16.
+        n_action_steps: actions of each chunk executed before predicting again (``<= chunk_size``).
+            Default 8.
+        num_atoms: dictionary size ``M``. Default 64.
+        max_atom_len: longest primitive ``K`` in steps (``<= chunk_size``). Default 8.
+        dim: width of the velocity transformer. Default 64.
+        depth: layers of the velocity transformer. Default 2.
+        heads: attention heads (must divide ``dim``). Default 4.
+        context_hidden: width of the context encoder MLP. Default 256.
+        energy_sparse: ``lambda_s``, cost per event. Default 1.0.
+        energy_prim: ``lambda_p``, cost of an owner change inside a smooth stretch. Default 0.01.
+        energy_geo: ``lambda_g``, weight of the event-geometry term. Default 0.01.
+        energy_eta: temporal-contiguity weight inside the geometry term. Default 0.1.
+        energy_rho: exclusivity weight inside the geometry term. Default 0.1.
+        energy_tau: smoothness scale of the integrity term, in normalized action units. Default 0.1.
+        beta: weight of the flow endpoint's energy in the joint loss. Default 0.1.
+        p_uncond: probability of dropping the context in training (classifier-free guidance). Default 0.1.
+        guidance: guidance scale at sampling, 1 = none. Default 1.0.
+        sample_steps: ODE steps at sampling. Default 10.
+        sampler: ``"euler"`` or ``"heun"``. Default ``"euler"``.
+        init_atoms_from_data: seed the atoms from segments of the first training batch. Default True.
+        action_frame: ``"relative"``: the model composes actions minus the current normalized
+            ``observation.state`` (when the two have the same size; otherwise absolute);
+            ``"absolute"``: the normalized actions themselves. Default ``"relative"``.
+        vision_backbone: torchvision ResNet used for image features. Default ``"resnet18"``.
+        pretrained_backbone_weights: torchvision weight name (e.g. ``"ResNet18_Weights.IMAGENET1K_V1"``,
+            needs a network or a filled torch cache); None = random init. Default None.
+        image_feature_dim: features per camera and step out of the vision encoder. Default 64.
+        normalization_mapping: normalization mode per feature type. VISUAL mean/std, STATE, ENV and
+            ACTION min/max to [-1, 1].
+        drop_n_last_frames: frames at each episode end never used as the current step, so that most
+            chunks are full. Default 7.
+        optimizer_lr, optimizer_betas, optimizer_eps, optimizer_weight_decay, optimizer_grad_clip_norm:
+            AdamW preset. Defaults 1e-3, (0.9, 0.999), 1e-8, 1e-4, 10.0.
+        scheduler_warmup_steps, scheduler_decay_steps, scheduler_decay_lr: cosine decay with warmup
+            preset (peak = ``optimizer_lr``). Defaults 500, 100000, 1e-5.
+    """
+
+    n_obs_steps: int = 2
+    chunk_size: int = 16
+    n_action_steps: int = 8
+
+    num_atoms: int = 64
+    max_atom_len: int = 8
+    dim: int = 64
+    depth: int = 2
+    heads: int = 4
+    context_hidden: int = 256
+
+    energy_sparse: float = 1.0
+    energy_prim: float = 0.01
+    energy_geo: float = 0.01
+    energy_eta: float = 0.1
+    energy_rho: float = 0.1
+    energy_tau: float = 0.1
+
+    beta: float = 0.1
+    p_uncond: float = 0.1
+    guidance: float = 1.0
+    sample_steps: int = 10
+    sampler: str = "euler"
+    init_atoms_from_data: bool = True
+
+    action_frame: str = "relative"
+
+    vision_backbone: str = "resnet18"
+    pretrained_backbone_weights: str | None = None
+    image_feature_dim: int = 64
+
+    normalization_mapping: dict[str, NormalizationMode] = field(
+        default_factory=lambda: {
+            "VISUAL": NormalizationMode.MEAN_STD,
+            "STATE": NormalizationMode.MIN_MAX,
+            "ENV": NormalizationMode.MIN_MAX,
+            "ACTION": NormalizationMode.MIN_MAX,
+        }
+    )
+    drop_n_last_frames: int = 7
+
+    optimizer_lr: float = 1e-3
+    optimizer_betas: tuple[float, float] = (0.9, 0.999)
+    optimizer_eps: float = 1e-8
+    optimizer_weight_decay: float = 1e-4
+    optimizer_grad_clip_norm: float = 10.0
+    scheduler_warmup_steps: int = 500
+    scheduler_decay_steps: int = 100_000
+    scheduler_decay_lr: float = 1e-5
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.n_obs_steps < 1:
+            raise ValueError(f"n_obs_steps must be >= 1, got {self.n_obs_steps}")
+        if not 1 <= self.n_action_steps <= self.chunk_size:
+            raise ValueError(
+                f"n_action_steps ({self.n_action_steps}) must be in 1..chunk_size ({self.chunk_size})"
+            )
+        if not 1 <= self.max_atom_len <= self.chunk_size:
+            raise ValueError(
+                f"max_atom_len ({self.max_atom_len}) must be in 1..chunk_size ({self.chunk_size}): "
+                "a primitive cannot be longer than the chunk"
+            )
+        if self.action_frame not in ACTION_FRAMES:
+            raise ValueError(f"action_frame must be one of {ACTION_FRAMES}, got {self.action_frame!r}")
+        if not self.vision_backbone.startswith("resnet"):
+            raise ValueError(
+                f"vision_backbone must be a torchvision ResNet (e.g. 'resnet18'), got {self.vision_backbone!r}"
+            )
+
+    @property
+    def energy_weights(self) -> dict[str, float]:
+        """The legality energy's weights, keyed as ``lerobot_sfm.energy.EnergyWeights`` names them."""
+        names = ("sparse", "prim", "geo", "eta", "rho", "tau")
+        return {name: getattr(self, f"energy_{name}") for name in names}
+
+    @property
+    def relative_actions(self) -> bool:
+        """True when actions are composed relative to the current state (the frame asked, dims equal)."""
+        state, action = self.robot_state_feature, self.action_feature
+        return (
+            self.action_frame == "relative"
+            and state is not None
+            and action is not None
+            and tuple(state.shape) == tuple(action.shape)
+        )
+
+    def get_optimizer_preset(self) -> AdamWConfig:
+        return AdamWConfig(
+            lr=self.optimizer_lr,
+            betas=self.optimizer_betas,
+            eps=self.optimizer_eps,
+            weight_decay=self.optimizer_weight_decay,
+            grad_clip_norm=self.optimizer_grad_clip_norm,
+        )
+
+    def get_scheduler_preset(self) -> CosineDecayWithWarmupSchedulerConfig:
+        return CosineDecayWithWarmupSchedulerConfig(
+            num_warmup_steps=self.scheduler_warmup_steps,
+            num_decay_steps=self.scheduler_decay_steps,
+            peak_lr=self.optimizer_lr,
+            decay_lr=self.scheduler_decay_lr,
+        )
+
+    def validate_features(self) -> None:
+        """Raise ``ValueError`` naming the missing feature and how to provide it."""
+        if self.action_feature is None:
+            raise ValueError(
+                f"the SFM policy needs an '{ACTION}' output feature (a 1-D vector per frame); the dataset or "
+                f"config has outputs {sorted(self.output_features or {})}: record actions under '{ACTION}' "
+                f"or rename them with --rename_map"
+            )
+        if len(self.action_feature.shape) != 1:
+            raise ValueError(
+                f"'{ACTION}' must be a 1-D vector per frame, got shape {self.action_feature.shape}"
+            )
+        if self.robot_state_feature is None and self.env_state_feature is None and not self.image_features:
+            raise ValueError(
+                f"the SFM policy needs at least one observation: '{OBS_STATE}', '{OBS_ENV_STATE}' or an image "
+                f"('observation.image*'); the inputs are {sorted(self.input_features or {})}: add one of them to "
+                f"the dataset (e.g. scripts/convert_pusht.py writes all three) or map yours with --rename_map"
+            )
+        shapes = {tuple(ft.shape) for ft in self.image_features.values()}
+        if len(shapes) > 1:
+            raise ValueError(f"all image features must have one shape, got {sorted(shapes)}")
+
+    @property
+    def observation_delta_indices(self) -> list[int]:
+        return list(range(1 - self.n_obs_steps, 1))
+
+    @property
+    def action_delta_indices(self) -> list[int]:
+        return list(range(self.chunk_size))
+
+    @property
+    def reward_delta_indices(self) -> None:
+        return None
