@@ -49,6 +49,11 @@ class SFMConfig(PreTrainedConfig):
         sample_steps: ODE steps at sampling. Default 10.
         sampler: ``"euler"`` or ``"heun"``. Default ``"euler"``.
         init_atoms_from_data: seed the atoms from segments of the first training batch. Default True.
+        init_library: a primitive library (directory or Hub repo id, as ``PrimitiveLibrary.save`` /
+            ``push_to_hub`` write it) whose atoms start the dictionary instead of data seeding; its
+            ``(M, C, K)`` must equal ``(num_atoms, action dim, max_atom_len)``. Default None.
+        dataset_repo_id: the training dataset's repo id, recorded from the dataset metadata when the
+            policy is built by ``make_policy`` (for the model card and the library's provenance).
         action_frame: ``"relative"``: the model composes actions minus the current normalized
             ``observation.state`` (when the two have the same size; otherwise absolute);
             ``"absolute"``: the normalized actions themselves. Default ``"relative"``.
@@ -90,6 +95,8 @@ class SFMConfig(PreTrainedConfig):
     sample_steps: int = 10
     sampler: str = "euler"
     init_atoms_from_data: bool = True
+    init_library: str | None = None
+    dataset_repo_id: str | None = None
 
     action_frame: str = "relative"
 

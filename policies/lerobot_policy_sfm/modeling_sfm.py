@@ -8,7 +8,9 @@ of the last ``n_obs_steps`` observations. The math lives in ``lerobot_sfm``.
 
 from __future__ import annotations
 
+import tempfile
 from collections import deque
+from contextvars import ContextVar
 from pathlib import Path
 
 import torch
@@ -18,11 +20,17 @@ from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 from safetensors import SafetensorError
 from torch import Tensor
 
+from lerobot_sfm import hub
+from lerobot_sfm.library import PrimitiveLibrary, atomic_write, load_library
 from lerobot_sfm.model import SFMModel, SFMModelConfig, check_finite
 from lerobot_sfm.placement import Event
 from lerobot_sfm.vision import ImageEncoder
 
 from .configuration_sfm import SFMConfig
+
+# True while from_pretrained builds the instance: the weights it loads replace any initial atoms, so
+# ``init_library`` is not read again (its source may be gone by then).
+_LOADING_PRETRAINED: ContextVar[bool] = ContextVar("sfm_loading_pretrained", default=False)
 
 
 class SFMPolicy(PreTrainedPolicy):
@@ -36,6 +44,10 @@ class SFMPolicy(PreTrainedPolicy):
         super().__init__(config)
         config.validate_features()
         self.config = config
+        meta = kwargs.get("dataset_meta")
+        if config.dataset_repo_id is None and getattr(meta, "repo_id", None):
+            config.dataset_repo_id = str(meta.repo_id)
+        self.eval_info: dict | None = None  # numbers for the model card (see set_eval_info)
         self.state_keys = [k for k in (OBS_STATE, OBS_ENV_STATE) if k in config.input_features]
         self.image_keys = list(config.image_features)
         self.image_encoder = (
@@ -66,7 +78,10 @@ class SFMPolicy(PreTrainedPolicy):
             )
         )
         # saved with the weights, so that a resumed run does not re-seed its atoms
-        self.register_buffer("atoms_initialized", torch.tensor(not config.init_atoms_from_data))
+        seeded = not config.init_atoms_from_data or config.init_library is not None
+        self.register_buffer("atoms_initialized", torch.tensor(seeded))
+        if config.init_library is not None and not _LOADING_PRETRAINED.get():
+            self._init_from_library(config.init_library)
         self.last_events: list[list[Event]] | None = None
         self.reset()
 
@@ -198,3 +213,156 @@ class SFMPolicy(PreTrainedPolicy):
                 f"cannot load the SFM weights from {path}: the file is truncated, corrupt or does not match "
                 f"config.json ({type(e).__name__}: {str(e)[:300]}). Re-save the checkpoint or use another one"
             ) from e
+
+    @classmethod
+    def from_pretrained(cls, pretrained_name_or_path, **kwargs):
+        """LeRobot's loader (a directory or a Hub repo id, through the Hub cache offline); the saved
+        weights are the atoms, so ``init_library`` is not read again."""
+        token = _LOADING_PRETRAINED.set(True)
+        try:
+            return super().from_pretrained(pretrained_name_or_path, **kwargs)
+        finally:
+            _LOADING_PRETRAINED.reset(token)
+
+    # ------------------------------------------------------------------------------ primitive library
+    def _init_from_library(self, source: str) -> None:
+        try:
+            library = load_library(source)
+        except ValueError as err:
+            raise ValueError(f"--policy.init_library={source!r}: {err}") from err
+        if library.frame != "position":
+            raise ValueError(
+                f"--policy.init_library={source!r} composes in the {library.frame!r} frame; the SFM policy "
+                "composes action chunks in the 'position' frame (normalized actions, relative to the state "
+                "or absolute): use a library saved by SFMPolicy.primitive_library()"
+            )
+        try:
+            library.load_into(self.model.dictionary)
+        except ValueError as err:
+            raise ValueError(f"--policy.init_library={source!r}: {err}") from err
+        self.atoms_initialized.fill_(True)
+
+    def primitive_library(self) -> PrimitiveLibrary:
+        """The learned atoms as a stand-alone ``PrimitiveLibrary`` (normalized action units, scale 1)."""
+        cfg = self.config
+
+        def spec(features):
+            return {k: {"type": ft.type.value, "shape": list(ft.shape)} for k, ft in (features or {}).items()}
+
+        info = {
+            "policy": self.name,
+            "dataset_repo_id": cfg.dataset_repo_id,
+            "action_frame": "relative" if cfg.relative_actions else "absolute",
+            "units": "normalized actions (the policy's normalizer, min/max to [-1, 1])",
+            "chunk_size": cfg.chunk_size,
+            "n_obs_steps": cfg.n_obs_steps,
+            "features": {"input": spec(cfg.input_features), "output": spec(cfg.output_features)},
+        }
+        return PrimitiveLibrary.from_dictionary(self.model.dictionary, frame="position", scale=1.0, info=info)
+
+    def push_library_to_hub(self, repo_id: str, private: bool = False, token: str | None = None) -> str:
+        """Upload the primitive library alone as its own Hub repo (``ConnectionError`` when offline)."""
+        return self.primitive_library().push_to_hub(repo_id, private=private, token=token)
+
+    def set_eval_info(self, eval_info: str | Path | dict | None) -> None:
+        """Numbers for the model card: lerobot-eval's ``eval_info.json`` (path or folder) or a dict."""
+        self.eval_info = hub.read_eval_info(eval_info)
+
+    # ------------------------------------------------------------------------------ saving and pushing
+    def _save_pretrained(self, save_directory: Path, state_dict: dict[str, Tensor] | None = None) -> None:
+        """Config and weights (LeRobot), then ``primitive_library/``, its picture and the model card.
+
+        The card shows the numbers of ``set_eval_info`` or, when absent, of an ``eval_info.json`` found
+        in ``save_directory``.
+        """
+        super()._save_pretrained(save_directory, state_dict=state_dict)
+        from lerobot_sfm.viz import plot_library
+
+        save_directory = Path(save_directory)
+        library = self.primitive_library()
+        library.save(save_directory / hub.LIBRARY_DIR)
+        png = save_directory / hub.LIBRARY_PNG
+        self._plot(library, png, plot_library)
+        eval_info = self.eval_info
+        if eval_info is None and (save_directory / hub.EVAL_INFO).is_file():
+            eval_info = hub.read_eval_info(save_directory / hub.EVAL_INFO)
+        repo_id = getattr(self, "_card_repo_id", None) or self.config.repo_id
+        card = hub.policy_card(self.config, library.info, eval_info, repo_id=repo_id)
+        atomic_write(save_directory / hub.CARD, lambda p: Path(p).write_text(card))
+
+    @staticmethod
+    def _plot(library: PrimitiveLibrary, png: Path, plot_library) -> None:
+        with tempfile.TemporaryDirectory(dir=png.parent) as tmp:
+            out = plot_library(library.effective_atoms, library.integer_widths, Path(tmp) / png.name, frame=library.frame)
+            out.replace(png)
+
+    def push_to_hub(
+        self,
+        repo_id: str,
+        *,
+        preprocessor=None,
+        postprocessor=None,
+        eval_info: str | Path | dict | None = None,
+        commit_message: str | None = None,
+        private: bool | None = None,
+        token: str | None = None,
+        branch: str | None = None,
+        create_pr: bool | None = None,
+        allow_patterns: list[str] | str | None = None,
+        ignore_patterns: list[str] | str | None = None,
+        delete_patterns: list[str] | str | None = None,
+        card_kwargs: dict | None = None,
+    ):
+        """Upload config, weights, ``primitive_library/``, its picture, the card (with ``eval_info``) and,
+        when given, the processors, in one commit. Offline or refused: ``ConnectionError`` naming the repo;
+        nothing local is touched (the files are staged in a temporary folder)."""
+        if eval_info is not None:
+            self.set_eval_info(eval_info)
+        with tempfile.TemporaryDirectory(ignore_cleanup_errors=True) as tmp:
+            staged = Path(tmp) / "policy"
+            self._card_repo_id = repo_id
+            try:
+                self.save_pretrained(staged)
+            finally:
+                self._card_repo_id = None
+            for processor in (preprocessor, postprocessor):
+                if processor is not None:
+                    processor.save_pretrained(staged)
+            return hub.upload_dir(
+                repo_id,
+                staged,
+                "SFM policy",
+                private=private,
+                token=token,
+                commit_message=commit_message,
+                branch=branch,
+                create_pr=create_pr,
+                allow_patterns=allow_patterns,
+                ignore_patterns=ignore_patterns,
+                delete_patterns=delete_patterns,
+            )
+
+    def push_model_to_hub(self, cfg, peft_model=None, state_dict=None, dataset_meta=None):
+        """What ``lerobot-train --policy.push_to_hub=true`` calls at the end of training: the same files
+        as LeRobot (config, weights, train config, card) plus the library and its picture. Failures are
+        a ``ConnectionError`` that says the checkpoints on disk are kept."""
+        if peft_model is not None:
+            try:
+                return super().push_model_to_hub(cfg, peft_model=peft_model, dataset_meta=dataset_meta)
+            except Exception as err:
+                raise ConnectionError(
+                    f"could not push the SFM policy to {self.config.repo_id!r} ({type(err).__name__}: {err}); "
+                    "the checkpoints on disk are kept"
+                ) from err
+        if dataset_meta is not None and self.config.dataset_repo_id is None:
+            self.config.dataset_repo_id = str(dataset_meta.repo_id)
+        with tempfile.TemporaryDirectory(ignore_cleanup_errors=True) as tmp:
+            staged = Path(tmp) / "policy"
+            self.save_pretrained(staged, state_dict=state_dict)
+            cfg.save_pretrained(staged)
+            return hub.upload_dir(
+                self.config.repo_id,
+                staged,
+                "SFM policy (weights, train config, primitive library, card)",
+                private=self.config.private,
+            )

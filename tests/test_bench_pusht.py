@@ -1,0 +1,42 @@
+"""scripts/bench_pusht.py --smoke: train, evaluate and time sfm and act end to end, table and JSON."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from test_pusht_data import REPO_ID, hf_env, state_dataset
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.slow
+def test_bench_smoke_writes_table_and_json(tmp_path_factory, tmp_path):
+    dataset = state_dataset(tmp_path_factory.getbasetemp())
+    out = tmp_path / "b1"
+    cmd = [sys.executable, str(REPO / "scripts" / "bench_pusht.py"), "--smoke", "--out", str(out)]
+    cmd += ["--dataset-root", str(dataset), "--repo-id", REPO_ID, "--policies", "sfm", "act"]
+    proc = subprocess.run(cmd, env=hf_env(tmp_path), capture_output=True, text=True, timeout=300, cwd=REPO)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
+
+    result = json.loads((out / "results.json").read_text())
+    assert result["protocol"]["smoke"] and result["protocol"]["steps"] == 2
+    assert "--policy.energy_tau=0.1" in result["protocol"]["policy_flags"]["sfm"], "sfm flags from configs/pusht_sfm.json"
+    rows = {r["policy"]: r for r in result["results"]}
+    assert set(rows) == {"sfm", "act"}
+    for r in rows.values():
+        assert 0.0 <= r["avg_max_reward"] <= 1.0 and 0.0 <= r["pc_success"] <= 100.0 and r["n_episodes"] == 1
+        assert r["train_time_s"] > 0 and r["predict_action_chunk_ms"] > 0 and r["select_action_ms"] > 0
+        assert Path(r["eval_info"]).is_file()
+    ckpt = Path(rows["sfm"]["checkpoint"])
+    assert (ckpt / "primitive_library" / "library.safetensors").is_file() and (ckpt / "README.md").is_file()
+
+    md = (out / "results.md").read_text()
+    assert md.startswith("| policy | avg_max_reward | pc_success | train time | predict_action_chunk ms")
+    assert "| sfm |" in md and "| act |" in md and "n/a (diffusion not run)" in md
+    assert md.strip() in proc.stdout
+
+    # a second run refuses to overwrite finished training unless told
+    again = subprocess.run(cmd, env=hf_env(tmp_path), capture_output=True, text=True, timeout=120, cwd=REPO)
+    assert again.returncode != 0 and "--reuse" in again.stderr
