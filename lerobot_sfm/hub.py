@@ -1,7 +1,7 @@
 """Hub artifacts of the SFM policy: the model card (with the primitive library picture and eval numbers)
 and uploads whose failures say what happened and that the local files are kept.
 
-Nothing here needs a network except :func:`upload_dir`. The card is plain Markdown with a YAML header
+Uploads go through :func:`lerobot_sfm.library.upload_folder`. The card is plain Markdown with a YAML header
 (``huggingface_hub.ModelCard.validate`` posts to the Hub, so it is not called when saving).
 """
 
@@ -111,50 +111,4 @@ def policy_card(
     return "\n".join(header + lines)
 
 
-def upload_dir(
-    repo_id: str,
-    folder: str | Path,
-    what: str,
-    *,
-    private: bool | None = None,
-    token: str | None = None,
-    commit_message: str | None = None,
-    branch: str | None = None,
-    create_pr: bool | None = None,
-    allow_patterns: list[str] | str | None = None,
-    ignore_patterns: list[str] | str | None = None,
-    delete_patterns: list[str] | str | None = None,
-):
-    """``create_repo`` + ``upload_folder``; any Hub or network failure becomes a ``ConnectionError`` that
-    names the repo and says that local files are kept."""
-    from huggingface_hub import HfApi
-    from huggingface_hub.errors import HfHubHTTPError, OfflineModeIsEnabled
-
-    try:
-        api = HfApi(token=token)
-        repo_id = api.create_repo(repo_id=repo_id, private=private, exist_ok=True).repo_id
-        return api.upload_folder(
-            repo_id=repo_id,
-            repo_type="model",
-            folder_path=str(folder),
-            commit_message=commit_message or f"Upload {what}",
-            revision=branch,
-            create_pr=create_pr,
-            allow_patterns=allow_patterns if allow_patterns is not None else UPLOAD_PATTERNS,
-            ignore_patterns=ignore_patterns,
-            delete_patterns=delete_patterns,
-        )
-    except OfflineModeIsEnabled as err:
-        raise ConnectionError(
-            f"could not push the {what} to {repo_id!r}: HF_HUB_OFFLINE is set, so there is no network. "
-            "Unset HF_HUB_OFFLINE and retry; every local file is kept."
-        ) from err
-    except (HfHubHTTPError, OSError, ValueError) as err:
-        raise ConnectionError(
-            f"could not push the {what} to {repo_id!r}: the Hub is unreachable or refused the upload "
-            f"({type(err).__name__}: {str(err)[:300]}). Check the network and `huggingface-cli login`, then "
-            "retry; every local file is kept."
-        ) from err
-
-
-__all__ = ["policy_card", "read_eval_info", "upload_dir", "LIBRARY_DIR", "LIBRARY_PNG"]
+__all__ = ["policy_card", "read_eval_info", "LIBRARY_DIR", "LIBRARY_PNG"]

@@ -169,8 +169,8 @@ class PrimitiveLibrary:
             info=meta.get("info", {}),
         )
 
-    def push_to_hub(self, repo_id: str, private: bool = False, token: str | None = None) -> str:
-        """Upload the library as its own Hub model repo; returns the commit URL.
+    def push_to_hub(self, repo_id: str, private: bool | None = None, token: str | None = None):
+        """Upload the library as its own Hub model repo; returns the commit info.
 
         Offline, or without credentials, raises ``ConnectionError`` saying so; nothing local is touched.
         """
@@ -219,26 +219,42 @@ def resolve(source: str | Path, files: tuple[str, ...]) -> Path:
         raise ValueError(f"cannot load {source!r}: {hint} ({type(err).__name__}: {err})") from err
 
 
-def upload_folder(repo_id: str, folder: str | Path, what: str, private: bool = False, token: str | None = None) -> str:
-    """``huggingface_hub.upload_folder`` with errors that say what happened and that local files are kept."""
+def upload_folder(
+    repo_id: str,
+    folder: str | Path,
+    what: str,
+    *,
+    private: bool | None = None,
+    token: str | None = None,
+    commit_message: str | None = None,
+    **upload_kwargs,
+):
+    """``create_repo`` + ``upload_folder``; a Hub or network failure becomes a ``ConnectionError`` that
+    names the repo and says that the local files are kept. ``upload_kwargs`` go to ``upload_folder``
+    (``allow_patterns``, ``revision``, ``create_pr``, ...)."""
     from huggingface_hub import HfApi
     from huggingface_hub.errors import HfHubHTTPError, OfflineModeIsEnabled
 
     try:
         api = HfApi(token=token)
-        api.create_repo(repo_id, private=private, exist_ok=True)
-        info = api.upload_folder(repo_id=repo_id, folder_path=str(folder), commit_message=f"Upload {what}")
-        return str(getattr(info, "commit_url", info))
+        repo_id = api.create_repo(repo_id=repo_id, private=private, exist_ok=True).repo_id
+        return api.upload_folder(
+            repo_id=repo_id,
+            repo_type="model",
+            folder_path=str(folder),
+            commit_message=commit_message or f"Upload {what}",
+            **upload_kwargs,
+        )
     except OfflineModeIsEnabled as err:
         raise ConnectionError(
-            f"could not push the {what} to {repo_id!r}: HF_HUB_OFFLINE is set. Unset it and retry; "
-            "the local files are untouched."
+            f"could not push the {what} to {repo_id!r}: HF_HUB_OFFLINE is set, so there is no network. "
+            "Unset HF_HUB_OFFLINE and retry; every local file is kept."
         ) from err
-    except (HfHubHTTPError, OSError) as err:
+    except (HfHubHTTPError, OSError, ValueError) as err:
         raise ConnectionError(
             f"could not push the {what} to {repo_id!r}: the Hub is unreachable or refused the upload "
-            f"({type(err).__name__}: {err}). Check the network and `huggingface-cli login`, then retry; "
-            "the local files are untouched."
+            f"({type(err).__name__}: {str(err)[:300]}). Check the network and `huggingface-cli login`, then "
+            "retry; every local file is kept."
         ) from err
 
 

@@ -24,6 +24,7 @@ from .placement import (
     binarize,
     decompose,
     gate,
+    one_per_onset,
     straight_through_bernoulli,
     synthesize,
 )
@@ -216,7 +217,8 @@ class SFMModel(nn.Module):
         valid = torch.ones(x.shape[0], x.shape[2], dtype=torch.bool, device=x.device) if valid is None else valid
         sample = self.training if sample is None else sample
         logits = self.placement_logits(x, valid, index)
-        return straight_through_bernoulli(logits, sample=sample) * self.onset_mask(valid)
+        events = straight_through_bernoulli(logits, sample=sample) * self.onset_mask(valid)
+        return one_per_onset(events, logits)
 
     def compose(self, events: Tensor) -> tuple[Tensor, Tensor]:
         """Synthesis ``D(R)``: trajectories ``(B, C, L)`` and the gate ``(B, M, K, L)`` of binary events."""
@@ -276,7 +278,8 @@ class SFMModel(nn.Module):
         v = self.velocity_field(z_t, t, h, drop, valid_len)
         fm = ((v - v_target) ** 2 * onsets).sum((1, 2)) / (c.num_atoms * valid_len.clamp(min=1))
 
-        r_flow = binarize(endpoint(z_t, t, v)) * onsets
+        r_end = endpoint(z_t, t, v)
+        r_flow = one_per_onset(binarize(r_end) * onsets, r_end)
         psi_flow, _, _ = self.energy(x, valid, r_flow)
         loss = psi_dec + fm + c.beta * psi_flow
         parts = {f"psi_{k}": v for k, v in terms.items()}
@@ -337,7 +340,7 @@ class SFMModel(nn.Module):
         scale = c.guidance if guidance is None else guidance
         fn = guided(velocity, scale if h is not None else 1.0)
         z1 = integrate(fn, noise, steps or c.sample_steps, sampler or c.sampler, project)
-        return (z1 > 0.5).to(noise.dtype) * onsets
+        return one_per_onset((z1 > 0.5).to(noise.dtype) * onsets, z1)
 
     @torch.no_grad()
     def generate(self, cond: Tensor | None = None, num_samples: int = 1, **kwargs) -> Tensor:

@@ -49,6 +49,23 @@ def binarize(placement: Tensor) -> Tensor:
     return (placement.detach() > 0.5).to(placement.dtype) + (soft - soft.detach())
 
 
+def one_per_onset(events: Tensor, priority: Tensor) -> Tensor:
+    """Keep, at every onset, only the event of highest ``priority`` among those that fired.
+
+    Two atoms starting at the same step cannot both own it, so the weaker ones are dropped before
+    synthesis (their entries become exact zeros); the winner and the events that did not fire keep
+    their straight-through gradients.
+    ``priority`` ``(B, M, L)`` is the placement probability ``q`` (dictionary side) or the flow's
+    continuous endpoint (flow side).
+    """
+    fired = events.detach() > 0.5
+    score = torch.where(fired, priority.detach(), torch.full_like(priority, -torch.inf))
+    best = score.argmax(dim=1, keepdim=True)
+    # Events that did not fire stay (value 0, gradient intact: the "switch on" signal).
+    drop = fired & ~torch.zeros_like(fired).scatter_(1, best, True)
+    return events * (~drop).to(events.dtype)
+
+
 def _offset_index(length: int, max_len: int, device) -> tuple[Tensor, Tensor]:
     """``(K, L)`` index ``t - s`` for the time layout and whether it is a real onset (``>= 0``)."""
     s = torch.arange(max_len, device=device)[:, None]
@@ -144,10 +161,12 @@ def decompose(gate_time: Tensor, widths: Tensor) -> list[list[Event]]:
 class PlacementEncoder(nn.Module):
     """Amortized placement inference: a trajectory to onset logits ``l(x)``, ``(B, M, L)``.
 
-    The onset probability factorises as ``q_{j,k} = rate_k * softmax_j(score_{j,k})``: a temporal
-    conv net decides *whether* a primitive starts at ``k`` and, with the matching cost of every
-    effective atom against the trajectory at ``k``, *which* one. The factorisation keeps the
-    expected number of onsets per step at most one, the regime legal placements live in.
+    ``l_{j,k} = onset_k + a_{j,k} - s * (cost_{j,k} - min_j' cost_{j',k})``: a temporal conv net
+    decides *whether* a primitive starts at ``k`` (``onset_k``, plus a per-atom correction
+    ``a_{j,k}``), and the matching cost of every effective atom against the trajectory at ``k``
+    decides *which*: the best-matching atom gets the onset logit, worse ones ``s`` per unit of
+    extra cost less. Each ``q = sigmoid(l)`` is free to reach 0 or 1, so placements can become
+    decisive.
 
     Args:
         channels: ``C``.
@@ -188,10 +207,9 @@ class PlacementEncoder(nn.Module):
             - 2 * torch.einsum("bjks,bcks,jcs->bjk", mw, xw, effective_atoms)
             + torch.einsum("bjks,jcs->bjk", mw, effective_atoms**2)
         ) / mw.sum(-1).clamp(min=1e-3)
-        score = self.atom_head(h) - self.log_match_scale.exp() * cost
-        log_q = F.logsigmoid(self.rate_head(h)) + torch.log_softmax(score, dim=1)
-        log_q = log_q.clamp(max=-1e-6)
-        return log_q - torch.log1p(-log_q.exp())
+        # Relative to the best atom at each onset: the best one gets the onset logit, the others less.
+        relative = cost - cost.amin(dim=1, keepdim=True)
+        return self.rate_head(h) + self.atom_head(h) - self.log_match_scale.exp() * relative
 
     @torch.no_grad()
     def keep(self, mask: Tensor) -> None:

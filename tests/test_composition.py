@@ -76,3 +76,16 @@ def test_integer_widths_are_straight_through():
     assert torch.equal(w.detach(), w.detach().round())
     w.sum().backward()
     assert d.width_logits.grad.abs().min() > 0
+
+
+def test_one_event_per_onset_keeps_the_strongest_and_the_gradients_of_silent_events():
+    from lerobot_sfm.placement import one_per_onset
+
+    logits = torch.tensor([[[2.0, -3.0], [3.0, -1.0], [1.0, -2.0]]], requires_grad=True)  # (1, M=3, L=2)
+    q = torch.sigmoid(logits)
+    fired = torch.tensor([[[1.0, 0.0], [1.0, 0.0], [0.0, 0.0]]])
+    events = one_per_onset(fired + (q - q.detach()), logits)
+    assert events.detach().tolist() == [[[0.0, 0.0], [1.0, 0.0], [0.0, 0.0]]]  # atom 1 beats atom 0 at onset 0
+    events.sum().backward()
+    assert logits.grad[0, 0, 0] == 0  # the dropped loser
+    assert (logits.grad[0, 2] != 0).all() and logits.grad[0, 1, 0] != 0  # silent events and the winner

@@ -21,7 +21,7 @@ from safetensors import SafetensorError
 from torch import Tensor
 
 from lerobot_sfm import hub
-from lerobot_sfm.library import PrimitiveLibrary, atomic_write, load_library
+from lerobot_sfm.library import PrimitiveLibrary, atomic_write, load_library, upload_folder
 from lerobot_sfm.model import SFMModel, SFMModelConfig, check_finite
 from lerobot_sfm.placement import Event
 from lerobot_sfm.vision import ImageEncoder
@@ -328,16 +328,16 @@ class SFMPolicy(PreTrainedPolicy):
             for processor in (preprocessor, postprocessor):
                 if processor is not None:
                     processor.save_pretrained(staged)
-            return hub.upload_dir(
+            return upload_folder(
                 repo_id,
                 staged,
                 "SFM policy",
                 private=private,
                 token=token,
                 commit_message=commit_message,
-                branch=branch,
+                revision=branch,
                 create_pr=create_pr,
-                allow_patterns=allow_patterns,
+                allow_patterns=allow_patterns if allow_patterns is not None else hub.UPLOAD_PATTERNS,
                 ignore_patterns=ignore_patterns,
                 delete_patterns=delete_patterns,
             )
@@ -360,9 +360,10 @@ class SFMPolicy(PreTrainedPolicy):
             staged = Path(tmp) / "policy"
             self.save_pretrained(staged, state_dict=state_dict)
             cfg.save_pretrained(staged)
-            return hub.upload_dir(
+            return upload_folder(
                 self.config.repo_id,
                 staged,
                 "SFM policy (weights, train config, primitive library, card)",
                 private=self.config.private,
+                allow_patterns=hub.UPLOAD_PATTERNS,
             )
