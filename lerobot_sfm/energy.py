@@ -42,17 +42,9 @@ def _count(valid: Tensor) -> Tensor:
     return valid.to(torch.float32).sum(-1).clamp(min=1)
 
 
-def reconstruction(x: Tensor, x_hat: Tensor, valid: Tensor, integrate: bool = False) -> Tensor:
-    """``Psi_rec = ||x - D(R)||^2`` over valid steps, ``(B,)``.
-
-    ``integrate`` compares the paths the steps add up to (cumulative sums): in the displacement
-    frame the trajectory is the sum of the composed velocities, and an error at one step shifts
-    every later point, so that is the error to weigh.
-    """
-    diff = (x - x_hat) * valid[:, None]
-    if integrate:
-        diff = diff.cumsum(-1)
-    err = (diff**2).sum(1) * valid
+def reconstruction(x: Tensor, x_hat: Tensor, valid: Tensor) -> Tensor:
+    """``Psi_rec = ||x - D(R)||^2`` over valid steps, ``(B,)``."""
+    err = ((x - x_hat) ** 2).sum(1) * valid
     return err.sum(-1) / _count(valid)
 
 
@@ -166,14 +158,10 @@ def legality_energy(
     widths: Tensor,
     soft_masks: Tensor,
     weights: EnergyWeights,
-    integrate: bool = False,
 ) -> tuple[Tensor, dict[str, Tensor]]:
-    """``Psi`` per trajectory ``(B,)`` and its terms (each ``(B,)``, unweighted).
-
-    ``integrate``: reconstruction on the path the steps add up to (the displacement frame).
-    """
+    """``Psi`` per trajectory ``(B,)`` and its terms (each ``(B,)``, unweighted)."""
     terms = {
-        "rec": reconstruction(x, x_hat, valid, integrate),
+        "rec": reconstruction(x, x_hat, valid),
         "sparse": event_budget(events, valid),
         "prim": primitive_integrity(gate_time, x, valid, weights.tau),
         "geo": geometry(events, effective_atoms, widths, soft_masks, weights.eta, weights.rho) / _count(valid),

@@ -47,9 +47,7 @@ class Forecaster:
             raise ValueError(f"obs_len must be >= 2 (constant velocity and the frames need two points), got {obs_len}")
         self.obs_len, self.pred_len, self.frame, self.scale = obs_len, pred_len, frame, scale
         length = obs_len + pred_len
-        self.config = SFMModelConfig(
-            channels=channels, length=length, cond_dim=channels * obs_len, frame=frame, **model
-        )
+        self.config = SFMModelConfig(channels=channels, length=length, cond_dim=channels * obs_len, **model)
         self.model = SFMModel(self.config)
 
     @property

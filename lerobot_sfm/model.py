@@ -56,8 +56,6 @@ class SFMModelConfig:
         sample_steps: ODE steps at sampling.
         sampler: ``"euler"`` or ``"heun"``.
         detach_target: stop the flow target's gradient into the dictionary side (ablation).
-        frame: ``"position"`` or ``"displacement"``, the frame of the trajectories; in the
-            displacement frame the reconstruction is measured on the path (cumulative sum).
         null_weight: weight of "no owner" in the gate's soft backward.
         energy: weights of the legality energy.
     """
@@ -84,7 +82,6 @@ class SFMModelConfig:
     sample_steps: int = 10
     sampler: str = "euler"
     detach_target: bool = False
-    frame: str = "position"
     null_weight: float = 0.25
     energy: EnergyWeights = field(default_factory=EnergyWeights)
 
@@ -108,8 +105,6 @@ class SFMModelConfig:
             raise ValueError(f"placement must be 'encoder' or 'table', got {self.placement!r}")
         if self.placement == "table" and self.num_trajectories < 1:
             raise ValueError("placement='table' needs num_trajectories (the table's row count)")
-        if self.frame not in ("position", "displacement"):
-            raise ValueError(f"frame must be 'position' or 'displacement', got {self.frame!r}")
         if self.sampler not in ("euler", "heun"):
             raise ValueError(f"sampler must be 'euler' or 'heun', got {self.sampler!r}")
         if self.dim % self.heads:
@@ -236,16 +231,7 @@ class SFMModel(nn.Module):
         d = self.dictionary
         x_hat, g = self.compose(events)
         total, terms = legality_energy(
-            x,
-            valid,
-            events,
-            g,
-            x_hat,
-            d.effective_atoms(),
-            d.integer_widths(),
-            d.length_masks(),
-            self.config.energy,
-            integrate=self.config.frame == "displacement",
+            x, valid, events, g, x_hat, d.effective_atoms(), d.integer_widths(), d.length_masks(), self.config.energy
         )
         return total, terms, x_hat
 

@@ -115,15 +115,3 @@ def test_event_budget_counts_events_and_has_gradient_at_zero():
     valid = torch.ones(1, 5, dtype=torch.bool)
     event_budget(events, valid).sum().backward()
     assert logits.grad.abs().min() > 0  # events that are off still feel the budget
-
-
-def test_integrated_reconstruction_weighs_early_velocity_errors_more():
-    from lerobot_sfm.energy import reconstruction
-
-    x = torch.zeros(1, 2, 10)
-    valid = torch.ones(1, 10, dtype=torch.bool)
-    early, late = x.clone(), x.clone()
-    early[0, 0, 1] = 1.0  # a wrong step early shifts every later point of the path
-    late[0, 0, 8] = 1.0
-    assert reconstruction(x, early, valid) == reconstruction(x, late, valid)
-    assert reconstruction(x, early, valid, integrate=True) > reconstruction(x, late, valid, integrate=True)
