@@ -33,9 +33,9 @@ class DemoConfig:
     pred: int = 12
     test_stride: int = 4
     frame: str = "displacement"
-    num_atoms: int = 128
+    num_atoms: int = 32
     max_atom_len: int = 8
-    sparse: float = 0.5
+    sparse: float = 1.0
     dim: int = 64
     depth: int = 2
     steps: int = 2000

@@ -12,7 +12,8 @@ Synthesis is one contraction in the time layout:
 forward pass (one owner per step: the covering event with the latest onset, ties to the lower atom
 index) and straight-through backward (a soft ownership over covering events weighted by their
 placement value), so wherever event ``(j, k)`` owns step ``t``, ``x_hat[:, t] == dt_j[:, t - k]``
-exactly, and steps no event covers are zero.
+exactly, and steps no event covers are zero. Before synthesis, :func:`one_per_onset` keeps one
+event per onset (the most probable), since two atoms starting at one step cannot both own it.
 """
 
 from __future__ import annotations

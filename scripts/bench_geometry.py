@@ -72,7 +72,9 @@ def main() -> int:
             cmd = [sys.executable, __file__, "--out", str(args.out), "--batch", str(args.batch),
                    "--repeats", str(args.repeats), "--case", form, str(m), str(length), str(k)]
             done = subprocess.run(cmd, capture_output=True, text=True)
-            if done.returncode != 0:
+            if done.returncode < 0:
+                row[form] = {"error": f"killed by signal {-done.returncode} (out of memory)"}
+            elif done.returncode != 0:
                 row[form] = {"error": done.stderr.strip().splitlines()[-1] if done.stderr else "failed"}
             else:
                 row[form] = json.loads(done.stdout.strip().splitlines()[-1])

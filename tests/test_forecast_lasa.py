@@ -1,0 +1,74 @@
+"""Fitting real LASA handwriting: the loss falls and held-out forecasts beat constant velocity."""
+
+import pytest
+import torch
+
+from lerobot_sfm.data.lasa import load_lasa
+from lerobot_sfm.data.windows import make_windows
+from lerobot_sfm.demo import medoid
+from lerobot_sfm.forecast import Forecaster, constant_velocity
+from lerobot_sfm.metrics import ade, fde, min_ade
+
+SHAPES = ["CShape", "GShape", "Sine"]
+
+
+@pytest.fixture(scope="module")
+def lasa_windows():
+    data = load_lasa(SHAPES, downsample=10)
+    train = [d for demos in data.values() for d in demos[:6]]
+    test = [demos[6] for demos in data.values()]
+    return make_windows(train, 20, 1)[0], make_windows(test, 20, 4)[0]
+
+
+def fitted(train, steps=300, seed=0):
+    f = Forecaster(2, 8, 12, frame="displacement", num_atoms=32, max_atom_len=8, dim=32, depth=1, energy={"sparse": 0.5})
+    history = f.fit(train, steps=steps, batch_size=32, seed=seed, progress=False)
+    return f, history
+
+
+def test_lasa_shapes_are_real_demonstrations():
+    data = load_lasa(SHAPES)
+    assert set(data) == set(SHAPES)
+    for demos in data.values():
+        assert demos.shape == (7, 2, 100) and torch.isfinite(demos).all()
+        assert demos[:, :, -1].abs().max() < 1.0  # LASA demonstrations all end at the origin
+
+
+def test_fit_lowers_the_loss_and_beats_constant_velocity_on_held_out_demos(lasa_windows):
+    train, test = lasa_windows
+    f, history = fitted(train)
+    first = sum(h["loss"] for h in history[:20]) / 20
+    last = sum(h["loss"] for h in history[-20:]) / 20
+    assert last < 0.7 * first, (first, last)
+    observed, future = test[..., :8], test[..., 8:]
+    torch.manual_seed(0)
+    samples = f.predict(observed, 10)
+    cv = constant_velocity(observed, 12)
+    # Best-of-10 (the forecasting convention, min over samples) against the deterministic baseline;
+    # the medoid, one real composition per window, must at least end closer than constant velocity.
+    assert float(min_ade(samples, future).mean()) < float(ade(cv, future).mean())
+    assert float(fde(medoid(samples), future).mean()) < float(fde(cv, future).mean())
+
+
+def test_same_seed_same_model_and_forecasts(lasa_windows):
+    train, test = lasa_windows
+    outs = []
+    for _ in range(2):
+        torch.manual_seed(0)
+        f, history = fitted(train[:256], steps=5)
+        torch.manual_seed(1)
+        outs.append((history[-1]["loss"], f.predict(test[:4, :, :8], 2)))
+    assert outs[0][0] == outs[1][0] and torch.equal(outs[0][1], outs[1][1])
+
+
+def test_bad_windows_raise_value_errors(lasa_windows):
+    train, _ = lasa_windows
+    f = Forecaster(2, 8, 12)
+    with pytest.raises(ValueError, match=r"must be \(N, 2, 20\)"):
+        f.fit(train[..., :15], steps=1)
+    bad = train[:8].clone()
+    bad[3, 0, 5] = float("nan")
+    with pytest.raises(ValueError, match="NaN or inf"):
+        f.fit(bad, steps=1)
+    with pytest.raises(ValueError, match="not fitted"):
+        f.predict(train[:2, :, :8])
