@@ -10,12 +10,18 @@ from dataclasses import fields
 def _demo(args: argparse.Namespace) -> int:
     from .demo import DemoConfig, run, table
 
-    overrides = {f.name: getattr(args, f.name) for f in fields(DemoConfig) if getattr(args, f.name, None) is not None}
+    overrides = {
+        f.name: getattr(args, f.name) for f in fields(DemoConfig) if getattr(args, f.name, None) is not None
+    }
     result = run(args.out, DemoConfig(**overrides), progress=not args.no_progress)
-    print(f"\nLASA handwriting, {result['test_windows']} held-out windows "
-          f"({result['train_windows']} training windows, {result['train_seconds']:.0f} s of training):\n")
+    print(
+        f"\nLASA handwriting, {result['test_windows']} held-out windows "
+        f"({result['train_windows']} training windows, {result['train_seconds']:.0f} s of training):\n"
+    )
     print(table(result))
-    print(f"\nwrote {args.out}/library/ (safetensors + JSON), library.png, decomposition.png, forecasts.png, metrics.json")
+    print(
+        f"\nwrote {args.out}/library/ (safetensors + JSON), library.png, decomposition.png, forecasts.png, metrics.json"
+    )
     return 0
 
 
@@ -32,7 +38,9 @@ def _plot(args: argparse.Namespace) -> int:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="sfm", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
-    demo = sub.add_parser("demo", help="fit a primitive library on LASA handwriting and forecast held-out demos")
+    demo = sub.add_parser(
+        "demo", help="fit a primitive library on LASA handwriting and forecast held-out demos"
+    )
     demo.add_argument("--out", default="outputs/demo", help="output directory")
     demo.add_argument("--steps", type=int, help="training steps")
     demo.add_argument("--num-atoms", dest="num_atoms", type=int, help="dictionary size M")

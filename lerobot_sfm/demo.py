@@ -95,7 +95,8 @@ def run(out: str | Path, config: DemoConfig | None = None, progress: bool = True
         f"sfm, best of {cfg.samples}": (min_ade(samples, future).mean(), min_fde(samples, future).mean()),
     }
     metrics = {
-        name: {"ade": float(a), "fde": float(f), "fde_ade": fde_ade_ratio(f, a)} for name, (a, f) in rows.items()
+        name: {"ade": float(a), "fde": float(f), "fde_ade": fde_ade_ratio(f, a)}
+        for name, (a, f) in rows.items()
     }
 
     # The library, with each atom's usage over the training windows.
@@ -130,7 +131,11 @@ def run(out: str | Path, config: DemoConfig | None = None, progress: bool = True
     )
     pick = torch.linspace(0, len(test) - 1, 6).long()
     viz.plot_forecasts(
-        observed[pick], future[pick], samples[pick], out / "forecasts.png", cv[pick],
+        observed[pick],
+        future[pick],
+        samples[pick],
+        out / "forecasts.png",
+        cv[pick],
         title=f"held-out LASA windows: {cfg.obs} observed, {cfg.pred} predicted",
     )
     viz.plot_losses(history, out / "losses.png")

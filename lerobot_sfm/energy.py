@@ -164,7 +164,8 @@ def legality_energy(
         "rec": reconstruction(x, x_hat, valid),
         "sparse": event_budget(events, valid),
         "prim": primitive_integrity(gate_time, x, valid, weights.tau),
-        "geo": geometry(events, effective_atoms, widths, soft_masks, weights.eta, weights.rho) / _count(valid),
+        "geo": geometry(events, effective_atoms, widths, soft_masks, weights.eta, weights.rho)
+        / _count(valid),
     }
     total = (
         terms["rec"]

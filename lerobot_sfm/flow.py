@@ -74,7 +74,14 @@ class VelocityNet(nn.Module):
     """
 
     def __init__(
-        self, length: int, channels: int, max_len: int, dim: int = 128, depth: int = 3, heads: int = 4, cond_dim: int = 0
+        self,
+        length: int,
+        channels: int,
+        max_len: int,
+        dim: int = 128,
+        depth: int = 3,
+        heads: int = 4,
+        cond_dim: int = 0,
     ) -> None:
         super().__init__()
         self.length, self.dim = length, dim
@@ -95,7 +102,9 @@ class VelocityNet(nn.Module):
 
     def condition(self, t: Tensor, context: Tensor | None, drop: Tensor | None, valid_len: Tensor) -> Tensor:
         """``(B, dim)`` AdaLN condition from time, context (or null where ``drop``), timeline length."""
-        c = self.time(sinusoidal(t * 1000, self.dim)) + self.timeline(sinusoidal(valid_len, self.dim, 2 * self.length))
+        c = self.time(sinusoidal(t * 1000, self.dim)) + self.timeline(
+            sinusoidal(valid_len, self.dim, 2 * self.length)
+        )
         if context is None or self.context is None:
             return c + self.null_context
         h = self.context(context)

@@ -44,7 +44,9 @@ class Forecaster:
     ) -> None:
         check_frame(frame)
         if obs_len < 2:
-            raise ValueError(f"obs_len must be >= 2 (constant velocity and the frames need two points), got {obs_len}")
+            raise ValueError(
+                f"obs_len must be >= 2 (constant velocity and the frames need two points), got {obs_len}"
+            )
         self.obs_len, self.pred_len, self.frame, self.scale = obs_len, pred_len, frame, scale
         length = obs_len + pred_len
         self.config = SFMModelConfig(channels=channels, length=length, cond_dim=channels * obs_len, **model)

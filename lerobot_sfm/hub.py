@@ -29,15 +29,21 @@ def read_eval_info(source: str | Path | dict | None) -> dict | None:
         if path.is_dir():
             path = path / EVAL_INFO
         if not path.is_file():
-            raise FileNotFoundError(f"{path} does not exist: pass the eval_info.json written by lerobot-eval --output_dir")
+            raise FileNotFoundError(
+                f"{path} does not exist: pass the eval_info.json written by lerobot-eval --output_dir"
+            )
         try:
             info = json.loads(path.read_text())
         except json.JSONDecodeError as err:
             raise ValueError(f"{path} is not valid JSON ({err})") from err
     overall = info.get("overall", info)
     if not isinstance(overall, dict):
-        raise ValueError(f"eval info must be a dict (lerobot-eval's eval_info.json or its 'overall'), got {type(overall)}")
-    return {k: v for k, v in overall.items() if isinstance(v, int | float | str) and not k.startswith("video")}
+        raise ValueError(
+            f"eval info must be a dict (lerobot-eval's eval_info.json or its 'overall'), got {type(overall)}"
+        )
+    return {
+        k: v for k, v in overall.items() if isinstance(v, int | float | str) and not k.startswith("video")
+    }
 
 
 def _fmt(v: Any) -> str:

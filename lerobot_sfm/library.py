@@ -133,9 +133,13 @@ class PrimitiveLibrary:
         try:
             meta = json.loads((directory / META).read_text())
         except (OSError, json.JSONDecodeError) as err:
-            raise ValueError(f"{directory / META} is missing or not valid JSON ({err}); re-save the library") from err
+            raise ValueError(
+                f"{directory / META} is missing or not valid JSON ({err}); re-save the library"
+            ) from err
         if meta.get("format") != "lerobot_sfm.primitive_library":
-            raise ValueError(f"{directory / META} is not a lerobot_sfm primitive library (format={meta.get('format')!r})")
+            raise ValueError(
+                f"{directory / META} is not a lerobot_sfm primitive library (format={meta.get('format')!r})"
+            )
         if int(meta.get("format_version", 0)) > FORMAT_VERSION:
             raise ValueError(
                 f"library format {meta['format_version']} is newer than this lerobot_sfm reads ({FORMAT_VERSION}): upgrade"
@@ -148,7 +152,9 @@ class PrimitiveLibrary:
             ) from err
         for key in ("atoms", "width_logits"):
             if key not in tensors:
-                raise ValueError(f"{directory / TENSORS} lacks the tensor {key!r}; it is not a complete library")
+                raise ValueError(
+                    f"{directory / TENSORS} lacks the tensor {key!r}; it is not a complete library"
+                )
         atoms, logits = tensors["atoms"], tensors["width_logits"]
         if atoms.dim() != 3 or logits.shape != atoms.shape[:1]:
             raise ValueError(
@@ -156,7 +162,9 @@ class PrimitiveLibrary:
                 "do not form a (M, C, K) library"
             )
         if tuple(atoms.shape) != (meta["num_atoms"], meta["channels"], meta["max_len"]):
-            raise ValueError(f"{directory}: the JSON says {meta['num_atoms']}x{meta['channels']}x{meta['max_len']} atoms, the tensors hold {tuple(atoms.shape)}")
+            raise ValueError(
+                f"{directory}: the JSON says {meta['num_atoms']}x{meta['channels']}x{meta['max_len']} atoms, the tensors hold {tuple(atoms.shape)}"
+            )
         if not (torch.isfinite(atoms).all() and torch.isfinite(logits).all()):
             raise ValueError(f"{directory / TENSORS} holds NaN or inf atoms")
         return cls(

@@ -214,7 +214,9 @@ class SFMModel(nn.Module):
     ) -> Tensor:
         """``R_dec``: binary straight-through onsets ``(B, M, L)`` that explain ``x`` (any ``L >= K``)."""
         self.check_inputs(x, valid, any_length=self.config.placement == "encoder")
-        valid = torch.ones(x.shape[0], x.shape[2], dtype=torch.bool, device=x.device) if valid is None else valid
+        valid = (
+            torch.ones(x.shape[0], x.shape[2], dtype=torch.bool, device=x.device) if valid is None else valid
+        )
         sample = self.training if sample is None else sample
         logits = self.placement_logits(x, valid, index)
         events = straight_through_bernoulli(logits, sample=sample) * self.onset_mask(valid)
@@ -231,7 +233,15 @@ class SFMModel(nn.Module):
         d = self.dictionary
         x_hat, g = self.compose(events)
         total, terms = legality_energy(
-            x, valid, events, g, x_hat, d.effective_atoms(), d.integer_widths(), d.length_masks(), self.config.energy
+            x,
+            valid,
+            events,
+            g,
+            x_hat,
+            d.effective_atoms(),
+            d.integer_widths(),
+            d.length_masks(),
+            self.config.energy,
         )
         return total, terms, x_hat
 
@@ -240,7 +250,12 @@ class SFMModel(nn.Module):
         return None if cond is None or self.context_encoder is None else self.context_encoder(cond)
 
     def velocity_field(
-        self, z: Tensor, t: Tensor, h: Tensor | None, drop: Tensor | None = None, valid_len: Tensor | None = None
+        self,
+        z: Tensor,
+        t: Tensor,
+        h: Tensor | None,
+        drop: Tensor | None = None,
+        valid_len: Tensor | None = None,
     ) -> Tensor:
         d = self.dictionary
         return self.velocity(z, t, d.soft_widths(), d.effective_atoms(), h, drop, valid_len)
@@ -317,7 +332,9 @@ class SFMModel(nn.Module):
         if noise is None:
             noise = c.sigma * torch.randn(n, self.dictionary.num_atoms, c.length, device=device)
         elif noise.shape != (n, self.dictionary.num_atoms, c.length):
-            raise ValueError(f"noise must be {(n, self.dictionary.num_atoms, c.length)}, got {tuple(noise.shape)}")
+            raise ValueError(
+                f"noise must be {(n, self.dictionary.num_atoms, c.length)}, got {tuple(noise.shape)}"
+            )
         h = self.encode_context(cond)
         if h is not None:
             h = h.repeat_interleave(num_samples, dim=0)

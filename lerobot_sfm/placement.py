@@ -152,7 +152,12 @@ def decompose(gate_time: Tensor, widths: Tensor) -> list[list[Event]]:
         order = torch.argsort(onsets * row.shape[0] + atoms)
         out.append(
             [
-                Event(int(atoms[i]), int(onsets[i]), int(widths[atoms[i]].round()), int(row[atoms[i], onsets[i]]))
+                Event(
+                    int(atoms[i]),
+                    int(onsets[i]),
+                    int(widths[atoms[i]].round()),
+                    int(row[atoms[i], onsets[i]]),
+                )
                 for i in order
             ]
         )
@@ -177,7 +182,12 @@ class PlacementEncoder(nn.Module):
     """
 
     def __init__(
-        self, channels: int, num_atoms: int, hidden: int = 64, init_rate: float = 0.1, init_match_scale: float = 10.0
+        self,
+        channels: int,
+        num_atoms: int,
+        hidden: int = 64,
+        init_rate: float = 0.1,
+        init_match_scale: float = 10.0,
     ) -> None:
         super().__init__()
         self.inp = nn.Conv1d(channels + 1, hidden, 5, padding=2)

@@ -37,7 +37,9 @@ def atom_paths(effective_atoms: Tensor, widths: Tensor, frame: str) -> list[Tens
     out = []
     for atom, w in zip(effective_atoms, widths.long().tolist(), strict=True):
         seg = atom[:, :w]
-        out.append(torch.cat([torch.zeros_like(seg[:, :1]), seg.cumsum(-1)], -1) if frame == "displacement" else seg)
+        out.append(
+            torch.cat([torch.zeros_like(seg[:, :1]), seg.cumsum(-1)], -1) if frame == "displacement" else seg
+        )
     return out
 
 
@@ -105,7 +107,9 @@ def plot_decomposition(
             t = torch.arange(e.onset, e.onset + e.owned)
             for c in range(seg.shape[0]):
                 ax.plot(t, seg[c], "-", color=colors[e.atom], lw=2)
-    handles = [plt.Line2D([], [], color=colors[a], lw=2, label=f"atom {a}") for a in sorted({e.atom for e in events})]
+    handles = [
+        plt.Line2D([], [], color=colors[a], lw=2, label=f"atom {a}") for a in sorted({e.atom for e in events})
+    ]
     ax.legend(handles=handles[:12], fontsize=7, loc="best")
     if two_d:
         ax.set_aspect("equal", "datalim")
@@ -145,7 +149,9 @@ def plot_forecasts(
     return _save(fig, path)
 
 
-def plot_losses(history: list[dict[str, float]], path: str | Path, keys: tuple[str, ...] = ("loss", "psi_rec", "flow")) -> Path:
+def plot_losses(
+    history: list[dict[str, float]], path: str | Path, keys: tuple[str, ...] = ("loss", "psi_rec", "flow")
+) -> Path:
     """Training curves of the given loss parts."""
     fig, ax = plt.subplots(figsize=(5, 3))
     for k in keys:

@@ -44,12 +44,16 @@ def run_case(form: str, m: int, length: int, k: int, batch: int, repeats: int) -
 
 
 def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--batch", type=int, default=8)
     parser.add_argument("--max-len", type=int, default=16, help="K, the longest atom")
     parser.add_argument("--repeats", type=int, default=2)
-    parser.add_argument("--literal-max-pairs", type=float, default=2e4, help="(L^2/2) pair iterations, at most")
+    parser.add_argument(
+        "--literal-max-pairs", type=float, default=2e4, help="(L^2/2) pair iterations, at most"
+    )
     parser.add_argument("--smoke", action="store_true")
     parser.add_argument("--case", nargs=4, metavar=("FORM", "M", "L", "K"), help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -59,7 +63,11 @@ def main() -> int:
         print(json.dumps(run_case(form, m, length, k, args.batch, args.repeats)))
         return 0
 
-    grid = [(64, 16), (256, 16)] if args.smoke else [(64, 16), (256, 64), (1024, 64), (4096, 64), (256, 256), (4096, 256)]
+    grid = (
+        [(64, 16), (256, 16)]
+        if args.smoke
+        else [(64, 16), (256, 64), (1024, 64), (4096, 64), (256, 256), (4096, 256)]
+    )
     args.out.mkdir(parents=True, exist_ok=True)
     rows = []
     for m, length in grid:
@@ -69,8 +77,21 @@ def main() -> int:
             if form == "literal" and length * length / 2 > args.literal_max_pairs:
                 row[form] = None
                 continue
-            cmd = [sys.executable, __file__, "--out", str(args.out), "--batch", str(args.batch),
-                   "--repeats", str(args.repeats), "--case", form, str(m), str(length), str(k)]
+            cmd = [
+                sys.executable,
+                __file__,
+                "--out",
+                str(args.out),
+                "--batch",
+                str(args.batch),
+                "--repeats",
+                str(args.repeats),
+                "--case",
+                form,
+                str(m),
+                str(length),
+                str(k),
+            ]
             done = subprocess.run(cmd, capture_output=True, text=True)
             if done.returncode < 0:
                 row[form] = {"error": f"killed by signal {-done.returncode} (out of memory)"}
@@ -89,7 +110,9 @@ def main() -> int:
         f, lit = r["factorised"], r["literal"]
         if lit is None or "error" in (lit or {}):
             why = "not run (too slow)" if lit is None else lit["error"]
-            lines.append(f"| {r['M']} | {r['L']} | {r['K']} | {f['seconds']:.4f} | {f['peak_mib']:.0f} | {why} | | | |")
+            lines.append(
+                f"| {r['M']} | {r['L']} | {r['K']} | {f['seconds']:.4f} | {f['peak_mib']:.0f} | {why} | | | |"
+            )
         else:
             agree = abs(f["value"] - lit["value"]) <= 1e-4 * max(abs(lit["value"]), 1e-9)
             lines.append(

@@ -91,12 +91,20 @@ def sfm_flags(config_path: Path = SFM_CONFIG) -> list[str]:
     try:
         policy = json.loads(Path(config_path).read_text())["policy"]
     except (OSError, json.JSONDecodeError, KeyError) as err:
-        raise SystemExit(f"cannot read the 'policy' section of {config_path} ({err}); pass --sfm-config") from err
+        raise SystemExit(
+            f"cannot read the 'policy' section of {config_path} ({err}); pass --sfm-config"
+        ) from err
     flags = []
     for key, value in policy.items():
         if key in ("type", "device", "push_to_hub"):
             continue
-        text = str(value).lower() if isinstance(value, bool) else json.dumps(value) if isinstance(value, list) else value
+        text = (
+            str(value).lower()
+            if isinstance(value, bool)
+            else json.dumps(value)
+            if isinstance(value, list)
+            else value
+        )
         flags.append(f"--policy.{key}={text}")
     return flags
 
@@ -106,11 +114,14 @@ def check_requirements(policies: list[str]) -> None:
     import importlib.util
 
     needs = {"diffusion": ("diffusers", "lerobot[diffusion]")}
-    missing = [(p, *needs[p]) for p in policies if p in needs and importlib.util.find_spec(needs[p][0]) is None]
+    missing = [
+        (p, *needs[p]) for p in policies if p in needs and importlib.util.find_spec(needs[p][0]) is None
+    ]
     if missing:
         lines = [f"  {p}: needs the '{mod}' package: pip install '{extra}'" for p, mod, extra in missing]
         raise SystemExit(
-            "missing dependencies (nothing was trained):\n" + "\n".join(lines)
+            "missing dependencies (nothing was trained):\n"
+            + "\n".join(lines)
             + f"\nInstall them into {sys.prefix}, or leave those policies out with --policies"
         )
 
@@ -129,7 +140,9 @@ def run(cmd: list[str], log: Path, timeout: float | None) -> float:
     with log.open("w") as f:
         f.write(" ".join(cmd) + "\n\n")
         f.flush()
-        proc = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, env=hf_env(), cwd=REPO, timeout=timeout)
+        proc = subprocess.run(
+            cmd, stdout=f, stderr=subprocess.STDOUT, env=hf_env(), cwd=REPO, timeout=timeout
+        )
     seconds = time.perf_counter() - start
     if proc.returncode != 0:
         tail = log.read_text()[-3000:]
@@ -141,8 +154,17 @@ def ensure_dataset(root: Path, repo_id: str, episodes: int | None) -> Path:
     if (root / "meta" / "info.json").is_file():
         return root
     if root.exists():
-        raise SystemExit(f"{root} exists but holds no LeRobotDataset (meta/info.json); remove it or fix --dataset-root")
-    cmd = [sys.executable, str(REPO / "scripts" / "convert_pusht.py"), "--root", str(root), "--repo-id", repo_id]
+        raise SystemExit(
+            f"{root} exists but holds no LeRobotDataset (meta/info.json); remove it or fix --dataset-root"
+        )
+    cmd = [
+        sys.executable,
+        str(REPO / "scripts" / "convert_pusht.py"),
+        "--root",
+        str(root),
+        "--repo-id",
+        repo_id,
+    ]
     if episodes is not None:
         cmd += ["--episodes", str(episodes)]
     print(f"converting PushT into {root} ...", flush=True)
@@ -188,7 +210,9 @@ def train(policy: str, args, out: Path) -> tuple[Path, float]:
     print(f"[{policy}] training {args.steps} steps ...", flush=True)
     seconds = run(cmd, out / policy / "train.log", timeout=None)
     if not ckpt.is_dir():
-        raise RuntimeError(f"[{policy}] lerobot-train finished but {ckpt} is missing; see {out / policy / 'train.log'}")
+        raise RuntimeError(
+            f"[{policy}] lerobot-train finished but {ckpt} is missing; see {out / policy / 'train.log'}"
+        )
     record.write_text(json.dumps({"train_time_s": seconds, "steps": args.steps}))
     print(f"[{policy}] trained in {seconds:.0f} s", flush=True)
     return ckpt, seconds
@@ -286,7 +310,9 @@ def table(rows: list[dict]) -> str:
         "|---|---|---|---|---|---|---|",
     ]
     for r in rows:
-        ratio = f"{r['select_action_ms'] / base['select_action_ms']:.2f}x" if base else "n/a (diffusion not run)"
+        ratio = (
+            f"{r['select_action_ms'] / base['select_action_ms']:.2f}x" if base else "n/a (diffusion not run)"
+        )
         lines.append(
             f"| {r['policy']} | {r['avg_max_reward']:.3f} | {r['pc_success']:.1f} % | {duration(r['train_time_s'])} "
             f"| {r['predict_action_chunk_ms']:.2f} | {r['select_action_ms']:.2f} | {ratio} |"
@@ -296,19 +322,41 @@ def table(rows: list[dict]) -> str:
 
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--dataset-root", type=Path, default=REPO / "data" / "pusht_sfm",
-                        help="converted PushT LeRobotDataset (converted with scripts/convert_pusht.py if missing)")
+    parser.add_argument(
+        "--dataset-root",
+        type=Path,
+        default=REPO / "data" / "pusht_sfm",
+        help="converted PushT LeRobotDataset (converted with scripts/convert_pusht.py if missing)",
+    )
     parser.add_argument("--repo-id", default="local/pusht_sfm", help="the dataset's repo id")
-    parser.add_argument("--out", type=Path, required=True, help="folder for runs, logs, results.json, results.md")
+    parser.add_argument(
+        "--out", type=Path, required=True, help="folder for runs, logs, results.json, results.md"
+    )
     parser.add_argument("--steps", type=int, default=None, help="training steps (B1: 3000)")
     parser.add_argument("--episodes", type=int, default=None, help="evaluation episodes (B1: 50)")
-    parser.add_argument("--episode-length", type=int, default=None, help="env steps per episode (default: gym-pusht's 300)")
+    parser.add_argument(
+        "--episode-length", type=int, default=None, help="env steps per episode (default: gym-pusht's 300)"
+    )
     parser.add_argument("--policies", nargs="+", choices=POLICIES, default=list(POLICIES))
-    parser.add_argument("--latency-calls", type=int, default=None, help="calls timed per latency figure (default 100)")
-    parser.add_argument("--sfm-config", type=Path, default=SFM_CONFIG, help="JSON whose 'policy' section sets sfm's flags")
-    parser.add_argument("--smoke", action="store_true", help="tiny run to check the pipeline: 2 steps, 1 episode of 10 steps, tiny models")
-    parser.add_argument("--reuse", action="store_true", help="keep finished training runs under --out (train time from their record)")
-    parser.add_argument("--overwrite", action="store_true", help="delete and redo existing training runs under --out")
+    parser.add_argument(
+        "--latency-calls", type=int, default=None, help="calls timed per latency figure (default 100)"
+    )
+    parser.add_argument(
+        "--sfm-config", type=Path, default=SFM_CONFIG, help="JSON whose 'policy' section sets sfm's flags"
+    )
+    parser.add_argument(
+        "--smoke",
+        action="store_true",
+        help="tiny run to check the pipeline: 2 steps, 1 episode of 10 steps, tiny models",
+    )
+    parser.add_argument(
+        "--reuse",
+        action="store_true",
+        help="keep finished training runs under --out (train time from their record)",
+    )
+    parser.add_argument(
+        "--overwrite", action="store_true", help="delete and redo existing training runs under --out"
+    )
     args = parser.parse_args(argv)
     if args.smoke:
         args.steps = args.steps or 2
@@ -330,7 +378,10 @@ def main(argv: list[str] | None = None) -> dict:
         row |= evaluate(policy, ckpt, args, args.out)
         row |= latency(ckpt, frames, args.latency_calls)
         rows.append(row)
-        print(f"[{policy}] {json.dumps({k: v for k, v in row.items() if isinstance(v, float | int)})}", flush=True)
+        print(
+            f"[{policy}] {json.dumps({k: v for k, v in row.items() if isinstance(v, float | int)})}",
+            flush=True,
+        )
 
     md = table(rows)
     protocol = {
@@ -341,10 +392,17 @@ def main(argv: list[str] | None = None) -> dict:
         "episode_length": args.episode_length,
         "dataset_root": str(args.dataset_root),
         "train_flags": TRAIN_FLAGS,
-        "policy_flags": {p: (sfm_flags(args.sfm_config) if p == "sfm" else POLICY_FLAGS[p]) for p in args.policies},
+        "policy_flags": {
+            p: (sfm_flags(args.sfm_config) if p == "sfm" else POLICY_FLAGS[p]) for p in args.policies
+        },
         "smoke_flags": {p: SMOKE_FLAGS[p] for p in args.policies} if args.smoke else None,
         "eval_flags": EVAL_FLAGS,
-        "latency": {"threads": 1, "batch": 1, "calls": args.latency_calls, "inputs": "first 64 dataset frames"},
+        "latency": {
+            "threads": 1,
+            "batch": 1,
+            "calls": args.latency_calls,
+            "inputs": "first 64 dataset frames",
+        },
         "train_time": "wall clock of lerobot-train, process start included",
     }
     result = {"protocol": protocol, "results": rows, "table": md}

@@ -48,7 +48,9 @@ def convert(
         raise ValueError(f"--downsample must be >= 1, got {downsample}")
     demos = load_lasa(shapes, downsample=downsample)
     if any(d.shape[-1] < 2 for d in demos.values()):
-        raise ValueError(f"--downsample {downsample} leaves fewer than 2 samples per demonstration; use a smaller one")
+        raise ValueError(
+            f"--downsample {downsample} leaves fewer than 2 samples per demonstration; use a smaller one"
+        )
     dataset = LeRobotDataset.create(
         repo_id, fps=fps, features=lasa_features(), root=root, robot_type="lasa_handwriting", use_videos=False
     )

@@ -22,7 +22,9 @@ def test_bench_smoke_writes_table_and_json(tmp_path_factory, tmp_path):
 
     result = json.loads((out / "results.json").read_text())
     assert result["protocol"]["smoke"] and result["protocol"]["steps"] == 2
-    assert "--policy.energy_tau=0.1" in result["protocol"]["policy_flags"]["sfm"], "sfm flags from configs/pusht_sfm.json"
+    assert "--policy.energy_tau=0.1" in result["protocol"]["policy_flags"]["sfm"], (
+        "sfm flags from configs/pusht_sfm.json"
+    )
     rows = {r["policy"]: r for r in result["results"]}
     assert set(rows) == {"sfm", "act"}
     for r in rows.values():

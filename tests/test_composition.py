@@ -12,7 +12,9 @@ def reference_owner(events: torch.Tensor, widths: torch.Tensor) -> dict[int, tup
     m, length = events.shape
     owner = {}
     for t in range(length):
-        covering = [(k, j) for j in range(m) for k in range(length) if events[j, k] > 0.5 and k <= t < k + widths[j]]
+        covering = [
+            (k, j) for j in range(m) for k in range(length) if events[j, k] > 0.5 and k <= t < k + widths[j]
+        ]
         if covering:
             k, j = max(covering, key=lambda kj: (kj[0], -kj[1]))
             owner[t] = (j, k)
@@ -85,7 +87,9 @@ def test_one_event_per_onset_keeps_the_strongest_and_the_gradients_of_silent_eve
     q = torch.sigmoid(logits)
     fired = torch.tensor([[[1.0, 0.0], [1.0, 0.0], [0.0, 0.0]]])
     events = one_per_onset(fired + (q - q.detach()), logits)
-    assert events.detach().tolist() == [[[0.0, 0.0], [1.0, 0.0], [0.0, 0.0]]]  # atom 1 beats atom 0 at onset 0
+    assert events.detach().tolist() == [
+        [[0.0, 0.0], [1.0, 0.0], [0.0, 0.0]]
+    ]  # atom 1 beats atom 0 at onset 0
     events.sum().backward()
     assert logits.grad[0, 0, 0] == 0  # the dropped loser
     assert (logits.grad[0, 2] != 0).all() and logits.grad[0, 1, 0] != 0  # silent events and the winner

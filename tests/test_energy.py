@@ -19,7 +19,13 @@ def random_dictionary(m, c, k, seed):
 
 @pytest.mark.parametrize(
     "m,length,k,b,binary",
-    [(1, 6, 3, 1, False), (3, 8, 4, 2, False), (5, 12, 6, 3, False), (8, 10, 10, 2, False), (4, 16, 5, 4, True)],
+    [
+        (1, 6, 3, 1, False),
+        (3, 8, 4, 2, False),
+        (5, 12, 6, 3, False),
+        (8, 10, 10, 2, False),
+        (4, 16, 5, 4, True),
+    ],
 )
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
 def test_factorised_geometry_equals_literal_double_sum(m, length, k, b, binary, dtype):
@@ -69,7 +75,9 @@ def geo_of(d, onsets, length=12, eta=1.0, rho=1.0):
 
 
 def test_continuous_join_costs_less_than_a_jump():
-    assert geo_of(two_atom_dictionary(jump=0.0), [(0, 0), (1, 4)]) < geo_of(two_atom_dictionary(jump=1.0), [(0, 0), (1, 4)])
+    assert geo_of(two_atom_dictionary(jump=0.0), [(0, 0), (1, 4)]) < geo_of(
+        two_atom_dictionary(jump=1.0), [(0, 0), (1, 4)]
+    )
 
 
 def test_gap_and_overlap_cost_more_than_contiguity():

@@ -21,7 +21,9 @@ def lasa_windows():
 
 
 def fitted(train, steps=300, seed=0):
-    f = Forecaster(2, 8, 12, frame="displacement", num_atoms=32, max_atom_len=8, dim=32, depth=1, energy={"sparse": 0.5})
+    f = Forecaster(
+        2, 8, 12, frame="displacement", num_atoms=32, max_atom_len=8, dim=32, depth=1, energy={"sparse": 0.5}
+    )
     history = f.fit(train, steps=steps, batch_size=32, seed=seed, progress=False)
     return f, history
 

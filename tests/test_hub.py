@@ -55,7 +55,11 @@ def stats():
     def mm(n, lo, hi):
         return {"min": torch.full((n,), lo), "max": torch.full((n,), hi)}
 
-    return {"observation.state": mm(2, 0.0, 512.0), "observation.environment_state": mm(16, 0.0, 512.0), "action": mm(2, 0.0, 512.0)}
+    return {
+        "observation.state": mm(2, 0.0, 512.0),
+        "observation.environment_state": mm(16, 0.0, 512.0),
+        "action": mm(2, 0.0, 512.0),
+    }
 
 
 def observation(seed=1):
@@ -69,7 +73,9 @@ def observation(seed=1):
 def act(policy, pre, post, obs):
     policy.reset()
     batch = pre(dict(obs))
-    noise = torch.randn(3, policy.config.num_atoms, policy.config.chunk_size, generator=torch.Generator().manual_seed(5))
+    noise = torch.randn(
+        3, policy.config.num_atoms, policy.config.chunk_size, generator=torch.Generator().manual_seed(5)
+    )
     return post(policy.predict_action_chunk(batch, noise=noise))
 
 
@@ -145,7 +151,9 @@ def test_from_pretrained_by_repo_id_through_the_offline_cache(tmp_path, offline_
     lay_out_cache(offline_hub, "someone/sfm-tiny", local)
 
     loaded = SFMPolicy.from_pretrained("someone/sfm-tiny")
-    pre = PolicyProcessorPipeline.from_pretrained("someone/sfm-tiny", config_filename="policy_preprocessor.json")
+    pre = PolicyProcessorPipeline.from_pretrained(
+        "someone/sfm-tiny", config_filename="policy_preprocessor.json"
+    )
     post = PolicyProcessorPipeline.from_pretrained(
         "someone/sfm-tiny",
         config_filename="policy_postprocessor.json",
@@ -159,7 +167,9 @@ def test_from_pretrained_by_repo_id_through_the_offline_cache(tmp_path, offline_
     assert expected.shape == (3, 8, 2) and expected.abs().max() > 1.5, "unnormalized to the stats' range"
     torch.testing.assert_close(got, expected)
     # the library alone, from a directory and from the policy repo's subfolder in the cache
-    lib = load_library(offline_hub / "models--someone--sfm-tiny" / "snapshots" / REVISION / "primitive_library")
+    lib = load_library(
+        offline_hub / "models--someone--sfm-tiny" / "snapshots" / REVISION / "primitive_library"
+    )
     torch.testing.assert_close(lib.atoms, policy.model.dictionary.atoms.detach())
 
 
@@ -192,7 +202,11 @@ def test_library_as_its_own_repo_initialises_a_new_policy(tmp_path, offline_hub)
 def test_init_library_mismatch_or_wrong_frame_is_a_clear_error(tmp_path):
     make_policy().primitive_library().save(tmp_path / "lib")
     with pytest.raises(ValueError, match=r"init_library=.*num_atoms, channels and max_atom_len"):
-        SFMPolicy(SFMConfig(device="cpu", **{**SMALL, "num_atoms": 6}, **features(), init_library=str(tmp_path / "lib")))
+        SFMPolicy(
+            SFMConfig(
+                device="cpu", **{**SMALL, "num_atoms": 6}, **features(), init_library=str(tmp_path / "lib")
+            )
+        )
     lib = PrimitiveLibrary.load(tmp_path / "lib")
     lib.frame = "displacement"
     lib.save(tmp_path / "disp")

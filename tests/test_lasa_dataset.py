@@ -19,12 +19,24 @@ DOWNSAMPLE = 20
 
 
 def env(tmp: Path) -> dict[str, str]:
-    return {**os.environ, "HF_HUB_OFFLINE": "1", "HF_HOME": str(tmp / "hf"), "HF_LEROBOT_HOME": str(tmp / "hfl")}
+    return {
+        **os.environ,
+        "HF_HUB_OFFLINE": "1",
+        "HF_HOME": str(tmp / "hf"),
+        "HF_LEROBOT_HOME": str(tmp / "hfl"),
+    }
 
 
 def test_convert_two_shapes_equals_load_lasa(tmp_path, monkeypatch):
     root = tmp_path / "lasa2"
-    cmd = [sys.executable, str(REPO / "scripts" / "convert_lasa.py"), "--root", str(root), "--repo-id", "local/lasa2"]
+    cmd = [
+        sys.executable,
+        str(REPO / "scripts" / "convert_lasa.py"),
+        "--root",
+        str(root),
+        "--repo-id",
+        "local/lasa2",
+    ]
     cmd += ["--shapes", *SHAPES, "--downsample", str(DOWNSAMPLE)]
     out = subprocess.run(cmd, env=env(tmp_path), capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr[-3000:]

@@ -15,13 +15,19 @@ def library() -> PrimitiveLibrary:
     with torch.no_grad():
         d.atoms.normal_()
         d.width_logits.normal_()
-    return PrimitiveLibrary.from_dictionary(d, frame="displacement", scale=2.5, usage=torch.arange(5.0), info={"data": "test"})
+    return PrimitiveLibrary.from_dictionary(
+        d, frame="displacement", scale=2.5, usage=torch.arange(5.0), info={"data": "test"}
+    )
 
 
 def test_round_trip_and_model_initialisation(tmp_path):
     lib = library()
     lib.save(tmp_path / "lib")
-    assert sorted(p.name for p in (tmp_path / "lib").iterdir()) == ["README.md", "library.json", "library.safetensors"]
+    assert sorted(p.name for p in (tmp_path / "lib").iterdir()) == [
+        "README.md",
+        "library.json",
+        "library.safetensors",
+    ]
     back = load_library(tmp_path / "lib")
     assert torch.equal(back.atoms, lib.atoms) and torch.equal(back.width_logits, lib.width_logits)
     assert back.frame == "displacement" and back.scale == 2.5 and torch.equal(back.usage, lib.usage)

@@ -8,7 +8,16 @@ import torch
 from lerobot_sfm.data.windows import make_windows, split_tracks
 from lerobot_sfm.forecast import constant_velocity
 from lerobot_sfm.frames import frame_scale, from_frame, to_frame
-from lerobot_sfm.metrics import ade, fde, fde_ade_ratio, histogram_edges, jsd, min_ade, min_fde, occupancy_histogram
+from lerobot_sfm.metrics import (
+    ade,
+    fde,
+    fde_ade_ratio,
+    histogram_edges,
+    jsd,
+    min_ade,
+    min_fde,
+    occupancy_histogram,
+)
 
 
 def test_ade_fde_on_a_known_case():

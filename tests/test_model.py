@@ -56,7 +56,9 @@ def test_detached_target_stops_flow_gradient_into_the_dictionary_side():
         model = small_model(detach_target=detach, init_rate=0.3)
         _, parts = model.loss(x, cond=cond)
         parts["flow"].mean().backward()
-        grads[detach] = sum(float(p.grad.abs().sum()) for p in model.placement.parameters() if p.grad is not None)
+        grads[detach] = sum(
+            float(p.grad.abs().sum()) for p in model.placement.parameters() if p.grad is not None
+        )
     assert grads[False] > 0 and grads[True] == 0
 
 
@@ -92,7 +94,9 @@ def test_fixed_noise_gives_identical_samples():
 def test_unconditional_generation_respects_the_sampled_length():
     model = small_model(cond_dim=0).eval()
     lengths = torch.tensor([5.0, 9.0, 16.0])
-    events = model.sample_placement(None, num_samples=1, batch_size=3, valid_len=lengths, noise=torch.ones(3, 8, 16))
+    events = model.sample_placement(
+        None, num_samples=1, batch_size=3, valid_len=lengths, noise=torch.ones(3, 8, 16)
+    )
     for row, n in zip(events, lengths.long(), strict=True):
         assert row[:, n:].sum() == 0 and row[:, :n].sum() > 0
 

@@ -293,7 +293,9 @@ class SFMPolicy(PreTrainedPolicy):
     @staticmethod
     def _plot(library: PrimitiveLibrary, png: Path, plot_library) -> None:
         with tempfile.TemporaryDirectory(dir=png.parent) as tmp:
-            out = plot_library(library.effective_atoms, library.integer_widths, Path(tmp) / png.name, frame=library.frame)
+            out = plot_library(
+                library.effective_atoms, library.integer_widths, Path(tmp) / png.name, frame=library.frame
+            )
             out.replace(png)
 
     def push_to_hub(
