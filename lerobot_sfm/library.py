@@ -132,15 +132,28 @@ class PrimitiveLibrary:
         directory = resolve(source, (TENSORS, META))
         try:
             meta = json.loads((directory / META).read_text())
-        except (OSError, json.JSONDecodeError) as err:
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
             raise ValueError(
                 f"{directory / META} is missing or not valid JSON ({err}); re-save the library"
             ) from err
+        if not isinstance(meta, dict):
+            raise ValueError(f"{directory / META} must hold a JSON object, got {type(meta).__name__}")
         if meta.get("format") != "lerobot_sfm.primitive_library":
             raise ValueError(
                 f"{directory / META} is not a lerobot_sfm primitive library (format={meta.get('format')!r})"
             )
-        if int(meta.get("format_version", 0)) > FORMAT_VERSION:
+        try:
+            version = int(meta.get("format_version", 0))
+            shape = (int(meta["num_atoms"]), int(meta["channels"]), int(meta["max_len"]))
+            alpha, scale, frame = float(meta["alpha"]), float(meta["scale"]), meta["frame"]
+            info = meta.get("info") or {}
+            if not isinstance(frame, str) or not isinstance(info, dict):
+                raise TypeError("'frame' must be a string and 'info' an object")
+        except (KeyError, TypeError, ValueError, OverflowError) as err:
+            raise ValueError(
+                f"{directory / META} lacks or mistypes a field ({type(err).__name__}: {err}); re-save the library"
+            ) from err
+        if version > FORMAT_VERSION:
             raise ValueError(
                 f"library format {meta['format_version']} is newer than this lerobot_sfm reads ({FORMAT_VERSION}): upgrade"
             )
@@ -161,20 +174,20 @@ class PrimitiveLibrary:
                 f"{directory / TENSORS}: atoms {tuple(atoms.shape)} and width_logits {tuple(logits.shape)} "
                 "do not form a (M, C, K) library"
             )
-        if tuple(atoms.shape) != (meta["num_atoms"], meta["channels"], meta["max_len"]):
+        if tuple(atoms.shape) != shape:
             raise ValueError(
-                f"{directory}: the JSON says {meta['num_atoms']}x{meta['channels']}x{meta['max_len']} atoms, the tensors hold {tuple(atoms.shape)}"
+                f"{directory}: the JSON says {shape[0]}x{shape[1]}x{shape[2]} atoms, the tensors hold {tuple(atoms.shape)}"
             )
         if not (torch.isfinite(atoms).all() and torch.isfinite(logits).all()):
             raise ValueError(f"{directory / TENSORS} holds NaN or inf atoms")
         return cls(
             atoms=atoms,
             width_logits=logits,
-            alpha=float(meta["alpha"]),
-            frame=meta["frame"],
-            scale=float(meta["scale"]),
+            alpha=alpha,
+            frame=frame,
+            scale=scale,
             usage=tensors.get("usage"),
-            info=meta.get("info", {}),
+            info=info,
         )
 
     def push_to_hub(self, repo_id: str, private: bool | None = None, token: str | None = None):

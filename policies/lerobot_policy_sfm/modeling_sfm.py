@@ -8,12 +8,16 @@ of the last ``n_obs_steps`` observations. The math lives in ``lerobot_sfm``.
 
 from __future__ import annotations
 
+import json
+import os
 import tempfile
 from collections import deque
 from contextvars import ContextVar
+from dataclasses import fields
 from pathlib import Path
 
 import torch
+from draccus.utils import DecodingError
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.policies.utils import populate_queues
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
@@ -41,6 +45,11 @@ class SFMPolicy(PreTrainedPolicy):
 
     def __init__(self, config: SFMConfig, dataset_stats: dict | None = None, **kwargs) -> None:
         """``dataset_stats`` is accepted for LeRobot's factory; normalization lives in the processors."""
+        if not isinstance(config, SFMConfig):
+            raise ValueError(
+                f"SFMPolicy needs an SFMConfig (type 'sfm'), got {type(config).__name__}: load that checkpoint "
+                "with its own policy class, or train an SFM policy with --policy.type=sfm"
+            )
         super().__init__(config)
         config.validate_features()
         self.config = config
@@ -105,16 +114,32 @@ class SFMPolicy(PreTrainedPolicy):
         actions = batch[ACTION]
         if actions.dim() == 2:  # a single step instead of a chunk
             actions = actions[:, None]
+        action_dim = self.config.action_feature.shape[0]
+        if actions.dim() != 3 or actions.shape[-1] != action_dim:
+            raise ValueError(
+                f"'{ACTION}' must be (B, chunk_size, {action_dim}) as in the policy's config, got "
+                f"{tuple(actions.shape)}: the dataset's actions do not match the policy's output feature"
+            )
         check_finite(ACTION, actions)
         x = self._to_model_frame(actions, batch)
         pad = batch.get(f"{ACTION}_is_pad")
         valid = None if pad is None else ~pad.bool()
         if self.training and not bool(self.atoms_initialized):
             self.model.dictionary.init_from_segments(x, valid)
+            self._sync_atoms_across_processes()
             self.atoms_initialized.fill_(True)
         loss, parts = self.model.loss(x, valid, self._context(batch))
         info = {k: float(v.detach().float().mean()) for k, v in parts.items()}
         return (loss.mean() if reduction == "mean" else loss), info
+
+    @torch.no_grad()
+    def _sync_atoms_across_processes(self) -> None:
+        """Under multi-process training (accelerate / torchrun) every rank seeds its atoms from its own
+        batch; DDP averages gradients but never re-syncs parameters, so take rank 0's atoms everywhere."""
+        dist = torch.distributed
+        if dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1:
+            for tensor in (self.model.dictionary.atoms, self.model.dictionary.width_logits):
+                dist.broadcast(tensor.data, src=0)
 
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
@@ -165,6 +190,13 @@ class SFMPolicy(PreTrainedPolicy):
             value = value.expand(-1, n, *value.shape[2:])
         if value.shape[1] != n:
             raise ValueError(f"'{key}' holds {value.shape[1]} observation steps, the policy uses {n}")
+        expected = tuple(self.config.input_features[key].shape)
+        got = tuple(value.shape[2:])
+        if (got != expected) if item_dims == 1 else (got[:1] != expected[:1]):
+            raise ValueError(
+                f"'{key}' has per-step shape {got} but the policy was built with {expected}: the observations "
+                "do not match the policy's config (another robot or dataset?); retrain or use a matching policy"
+            )
         check_finite(f"observation '{key}'", value)
         return value
 
@@ -218,11 +250,45 @@ class SFMPolicy(PreTrainedPolicy):
     def from_pretrained(cls, pretrained_name_or_path, **kwargs):
         """LeRobot's loader (a directory or a Hub repo id, through the Hub cache offline); the saved
         weights are the atoms, so ``init_library`` is not read again."""
+        if kwargs.get("config") is None:
+            cls._check_config_file(Path(pretrained_name_or_path) / "config.json")
+        elif not isinstance(kwargs["config"], SFMConfig):
+            raise ValueError(
+                f"SFMPolicy needs an SFMConfig (type 'sfm'), got {type(kwargs['config']).__name__}"
+            )
         token = _LOADING_PRETRAINED.set(True)
         try:
             return super().from_pretrained(pretrained_name_or_path, **kwargs)
+        except DecodingError as err:
+            raise ValueError(
+                f"{pretrained_name_or_path}: config.json is not a valid SFM config ({err}); re-save the "
+                "checkpoint or fix the named fields"
+            ) from err
         finally:
             _LOADING_PRETRAINED.reset(token)
+
+    @staticmethod
+    def _check_config_file(path: Path) -> None:
+        """A local ``config.json`` must be valid JSON of type ``sfm`` with only SFMConfig fields."""
+        if not path.is_file():
+            return  # a Hub repo id, or a missing file: LeRobot's loader says so
+        try:
+            raw = json.loads(path.read_text())
+        except (UnicodeDecodeError, json.JSONDecodeError) as err:
+            raise ValueError(f"{path} is not valid JSON ({err}); re-save the checkpoint") from err
+        if not isinstance(raw, dict):
+            raise ValueError(f"{path} must hold a JSON object, got {type(raw).__name__}")
+        if raw.get("type") != SFMPolicy.name:
+            raise ValueError(
+                f"{path} describes a policy of type {raw.get('type')!r}, not 'sfm': load it with that policy's "
+                "class (e.g. lerobot's make_policy / --policy.path), or point at an SFM checkpoint"
+            )
+        unknown = sorted(set(raw) - {f.name for f in fields(SFMConfig)} - {"type"})
+        if unknown:
+            raise ValueError(
+                f"{path} has keys that SFMConfig does not know: {unknown}; remove them (a newer lerobot_sfm "
+                "or another policy wrote this file?)"
+            )
 
     # ------------------------------------------------------------------------------ primitive library
     def _init_from_library(self, source: str) -> None:
@@ -275,10 +341,15 @@ class SFMPolicy(PreTrainedPolicy):
         The card shows the numbers of ``set_eval_info`` or, when absent, of an ``eval_info.json`` found
         in ``save_directory``.
         """
-        super()._save_pretrained(save_directory, state_dict=state_dict)
         from lerobot_sfm.viz import plot_library
 
         save_directory = Path(save_directory)
+        # LeRobot writes config.json and model.safetensors in place; stage them and rename each into
+        # place, so that a crash mid-save leaves the previous file (or none), never a half-written one
+        with tempfile.TemporaryDirectory(dir=save_directory, prefix=".staging-") as tmp:
+            super()._save_pretrained(Path(tmp), state_dict=state_dict)
+            for staged in Path(tmp).iterdir():
+                os.replace(staged, save_directory / staged.name)
         library = self.primitive_library()
         library.save(save_directory / hub.LIBRARY_DIR)
         png = save_directory / hub.LIBRARY_PNG
