@@ -15,8 +15,9 @@ def _demo(args: argparse.Namespace) -> int:
     }
     result = run(args.out, DemoConfig(**overrides), progress=not args.no_progress)
     print(
-        f"\nLASA handwriting, {result['test_windows']} held-out windows "
-        f"({result['train_windows']} training windows, {result['train_seconds']:.0f} s of training):\n"
+        f"\nLASA handwriting, {result['test_windows']} held-out test windows ({result['train_windows']} "
+        f"training windows, {result['train_seconds']:.0f} s of training; guidance {result['guidance']} "
+        f"chosen on {result['validation_windows']} validation windows):\n"
     )
     print(table(result))
     print(

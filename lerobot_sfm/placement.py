@@ -5,7 +5,7 @@ of trajectory ``b``. An event ``(j, k)`` covers steps ``k .. k + wbar_j - 1``. P
 live in two layouts:
 
 - *band* ``(B, M, L, K)``: ``[j, k, s]`` is event ``(j, k)`` at its own offset ``s`` (time ``k + s``);
-- *time* ``(B, M, K, L)``: ``[j, s, t]`` is event ``(j, t - s)`` at time ``t``.
+- *time* ``(B, M, K, L)``: ``[j, s, t]`` is event ``(j, t - s)`` at time ``t`` (see :func:`time_to_band`).
 
 Synthesis is one contraction in the time layout:
 ``x_hat[:, t] = sum_{j, s} G[j, s, t] * dt_j[:, s]``, with ``G`` the gate. The gate is hard in the
@@ -72,14 +72,6 @@ def _offset_index(length: int, max_len: int, device) -> tuple[Tensor, Tensor]:
     s = torch.arange(max_len, device=device)[:, None]
     t = torch.arange(length, device=device)[None, :]
     return (t - s).clamp(min=0), t - s >= 0
-
-
-def band_to_time(band: Tensor) -> Tensor:
-    """``(..., L, K)`` band ``[k, s]`` to ``(..., K, L)`` time layout ``[s, t] = band[t - s, s]``."""
-    length, max_len = band.shape[-2], band.shape[-1]
-    idx, ok = _offset_index(length, max_len, band.device)
-    gathered = band.transpose(-1, -2).gather(-1, idx.expand(*band.shape[:-2], max_len, length))
-    return gathered * ok.to(band.dtype)
 
 
 def time_to_band(timeline: Tensor) -> Tensor:

@@ -27,6 +27,8 @@ def fit(
 
     Returns one dict per step with the mean loss and parts, for plots and tests.
     """
+    if steps < 1:
+        raise ValueError(f"steps must be >= 1, got {steps}")
     opt = torch.optim.AdamW(module.parameters(), lr=lr, weight_decay=weight_decay)
     warmup = min(warmup, max(steps // 10, 1))
 

@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from lerobot_sfm.placement import band_to_time, decompose, gate, synthesize, time_to_band
+from lerobot_sfm.placement import decompose, gate, synthesize, time_to_band
 from lerobot_sfm.primitives import PrimitiveDictionary
 
 
@@ -56,10 +56,13 @@ def test_gate_is_one_hot_forward_and_differentiable_backward():
     assert d.atoms.grad.abs().sum() > 0 and d.width_logits.grad.abs().sum() > 0
 
 
-def test_band_and_time_layouts_are_inverse():
-    band = torch.randn(2, 3, 9, 4)
-    band = band * (torch.arange(9)[:, None] + torch.arange(4)[None] < 9)  # entries past the end are dropped
-    assert torch.equal(time_to_band(band_to_time(band)), band)
+def test_time_layout_to_band_layout():
+    timeline = torch.randn(2, 3, 4, 9)  # (B, M, K, L): [s, t]
+    band = time_to_band(timeline)  # (B, M, L, K): [k, s] = timeline[s, k + s]
+    for k in range(9):
+        for s in range(4):
+            want = timeline[..., s, k + s] if k + s < 9 else torch.zeros(2, 3)
+            assert torch.equal(band[..., k, s], want)
 
 
 def test_decompose_lists_the_owning_events():
