@@ -99,12 +99,17 @@ def read_eth_ucy(scene: str, split: str = "test", root: str | Path | None = None
     if not folder.is_dir():
         found = sorted(p.name for p in root.iterdir() if p.is_dir()) if root.is_dir() else []
         raise FileNotFoundError(f"ETH/UCY folder {folder} not found (scenes under {root}: {found})")
-    files = sorted(folder.glob("*.txt"))
+    return read_track_folder(folder, 2)
+
+
+def read_track_folder(folder: Path, num_coords: int) -> AgentTracks:
+    """Every ``*.txt`` track file of one split folder (ETH/UCY and 3DMoTraj share the layout)."""
+    files = sorted(Path(folder).glob("*.txt"))
     if not files:
         raise FileNotFoundError(f"no .txt files in {folder}")
     out = AgentTracks()
     for f in files:
-        out.extend(read_track_file(f, 2))
+        out.extend(read_track_file(f, num_coords))
     return out
 
 

@@ -17,7 +17,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .eth_ucy import SPLITS, AgentTracks, read_track_file, tracks_to_windows
+from .eth_ucy import SPLITS, AgentTracks, read_track_folder, tracks_to_windows
 from .pusht import shared_data_dir
 from .windows import split_tracks
 
@@ -37,13 +37,7 @@ def read_motraj3d(root: str | Path, scenario: str, split: str = "test") -> Agent
     folder = Path(root) / scenario / split
     if not folder.is_dir():
         raise FileNotFoundError(f"3DMoTraj folder {folder} not found")
-    files = sorted(folder.glob("*.txt"))
-    if not files:
-        raise FileNotFoundError(f"no .txt files in {folder}")
-    out = AgentTracks()
-    for f in files:
-        out.extend(read_track_file(f, 3))
-    return out
+    return read_track_folder(folder, 3)
 
 
 def motraj3d_windows(
