@@ -15,3 +15,19 @@ def shared_data() -> Path:
     if not SHARED_DATA.is_dir():
         pytest.skip(f"shared data not found at {SHARED_DATA} (set SFM_SHARED_DATA)")
     return SHARED_DATA
+
+
+@pytest.fixture(scope="session")
+def pusht_dataset(tmp_path_factory) -> Path:
+    """PushT's first 10 episodes converted once per session (state and keypoints)."""
+    from test_pusht_data import state_dataset
+
+    return state_dataset(tmp_path_factory.getbasetemp())
+
+
+@pytest.fixture(scope="session")
+def pusht_pixels_dataset(tmp_path_factory) -> Path:
+    """PushT's first 2 episodes converted once per session with rendered 96x96 frames."""
+    from test_pusht_data import pixels_dataset
+
+    return pixels_dataset(tmp_path_factory.getbasetemp())

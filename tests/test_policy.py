@@ -13,7 +13,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 from lerobot.configs import PreTrainedConfig  # noqa: E402
 from lerobot.configs.types import FeatureType, PolicyFeature  # noqa: E402
 from lerobot_policy_sfm import SFMConfig, SFMPolicy, make_sfm_pre_post_processors  # noqa: E402
-from test_pusht_data import REPO_ID, hf_env, pixels_dataset, state_dataset  # noqa: E402
+from test_pusht_data import REPO_ID, hf_env  # noqa: E402
 
 from lerobot_sfm.placement import Event  # noqa: E402
 
@@ -23,17 +23,6 @@ SMALL = dict(
     num_atoms=8, max_atom_len=4, dim=32, depth=1, heads=2, context_hidden=32, chunk_size=8, n_action_steps=4
 )
 SMALL_CLI = [f"--policy.{k}={v}" for k, v in SMALL.items()]
-
-
-@pytest.fixture(scope="session")
-def pusht_dataset(tmp_path_factory) -> Path:
-    """The converted 10-episode dataset, shared on disk with test_pusht_data."""
-    return state_dataset(tmp_path_factory.getbasetemp())
-
-
-@pytest.fixture(scope="session")
-def pusht_pixels_dataset(tmp_path_factory) -> Path:
-    return pixels_dataset(tmp_path_factory.getbasetemp())
 
 
 def features(state=True, env=True, image=False, action=True):

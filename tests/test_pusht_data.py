@@ -56,16 +56,6 @@ def pixels_dataset(base: Path) -> Path:
     return convert(base / "pusht2_pixels", 2, "--images", "--no-keypoints")
 
 
-@pytest.fixture(scope="session")
-def pusht_dataset(tmp_path_factory) -> Path:
-    return state_dataset(tmp_path_factory.getbasetemp())
-
-
-@pytest.fixture(scope="session")
-def pusht_pixels_dataset(tmp_path_factory) -> Path:
-    return pixels_dataset(tmp_path_factory.getbasetemp())
-
-
 def test_reader_splits_episodes():
     if not ZARR.exists():
         pytest.skip("PushT zarr not found")

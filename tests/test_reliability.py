@@ -25,7 +25,6 @@ from test_policy import (  # noqa: E402
     eval_cmd,
     make_policy,
     observation,
-    pusht_dataset,  # noqa: F401  (session fixture)
     train_batch,
     train_cmd,
 )

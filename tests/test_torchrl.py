@@ -18,7 +18,7 @@ from lerobot_policy_sfm import SFMConfig, SFMPolicy, make_sfm_pre_post_processor
 from lerobot_policy_sfm.torchrl_sfm import SFMActor, SFMLoss, load_sfm  # noqa: E402
 from tensordict import TensorDict  # noqa: E402
 from test_policy import SMALL, SMALL_CLI, eval_cmd, features, run, train_cmd  # noqa: E402
-from test_pusht_data import REPO_ID, state_dataset  # noqa: E402
+from test_pusht_data import REPO_ID  # noqa: E402
 from torchrl.envs.utils import ExplorationType, set_exploration_type  # noqa: E402
 
 from lerobot_sfm import rl  # noqa: E402
@@ -27,11 +27,6 @@ from lerobot_sfm.library import PrimitiveLibrary  # noqa: E402
 REPO = Path(__file__).resolve().parents[1]
 EPISODE_LENGTH = 50
 EPISODES = 2
-
-
-@pytest.fixture(scope="session")
-def pusht_dataset(tmp_path_factory) -> Path:
-    return state_dataset(tmp_path_factory.getbasetemp())
 
 
 @pytest.fixture(scope="session")
