@@ -3,6 +3,13 @@ from pathlib import Path
 
 import pytest
 import torch
+from hypothesis import settings
+
+# Fuzz tests: the default profile replays the same 60 examples every run, so CI is reproducible;
+# `HYPOTHESIS_PROFILE=deep pytest tests/test_reliability.py -k fuzz` searches thousands of fresh ones.
+settings.register_profile("default", max_examples=60, derandomize=True)
+settings.register_profile("deep", max_examples=5000)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "default"))
 
 torch.set_num_threads(max(1, min(2, os.cpu_count() or 1)))
 

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
@@ -411,7 +411,7 @@ def test_loading_policy_and_library_never_unpickles(tmp_path, monkeypatch):
 
 # ------------------------------------------------------------------------- 5. fuzzing
 
-FUZZ = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+FUZZ = settings(deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 
 
 @pytest.fixture(scope="module")
@@ -519,6 +519,7 @@ def test_fuzz_eth_ucy_track_text(tmp_path, text, num_coords):
 
 @FUZZ
 @given(data=st.binary(max_size=400), valid_prefix=st.booleans())
+@example(data=b"\x08\x00", valid_prefix=False)  # Example.features as a varint: once a TypeError
 def test_fuzz_tfrecord_and_example_parsing(tmp_path, data, valid_prefix):
     from lerobot_sfm.data import rlds
 

@@ -127,15 +127,24 @@ def _fields(buf: bytes) -> Iterator[tuple[int, int, bytes | int]]:
         yield number, wire, value
 
 
+def _message(value: bytes | int, what: str) -> bytes:
+    """A field that must hold a nested message or bytes: a varint in its place means the record is corrupt."""
+    if not isinstance(value, bytes):
+        raise ValueError(f"corrupt tf.train.Example: {what} is a varint where a length-delimited field belongs")
+    return value
+
+
 def _decode_feature(buf: bytes) -> list[bytes] | np.ndarray:
     for number, _, value in _fields(buf):
+        if number in (1, 2, 3):
+            value = _message(value, "a Feature's value list")
         if number == 1:  # BytesList
-            return [v for k, _, v in _fields(value) if k == 1]
+            return [_message(v, "a BytesList entry") for k, _, v in _fields(value) if k == 1]
         if number == 2:  # FloatList
             parts = []
             for k, _wire, v in _fields(value):
                 if k == 1:
-                    parts.append(np.frombuffer(v, dtype="<f4"))  # packed (wire 2) or one fixed32 (wire 5)
+                    parts.append(np.frombuffer(_message(v, "a FloatList entry"), dtype="<f4"))  # packed (wire 2) or one fixed32 (wire 5)
             return np.concatenate(parts) if parts else np.zeros(0, np.float32)
         if number == 3:  # Int64List
             vals: list[int] = []
@@ -159,15 +168,15 @@ def parse_example(data: bytes) -> dict[str, list[bytes] | np.ndarray]:
     for number, _, features in _fields(data):
         if number != 1:
             continue
-        for k, _, entry in _fields(features):
+        for k, _, entry in _fields(_message(features, "Example.features")):
             if k != 1:
                 continue
             name, value = None, b""
-            for ek, _, ev in _fields(entry):
+            for ek, _, ev in _fields(_message(entry, "a Features map entry")):
                 if ek == 1:
-                    name = ev.decode("utf-8")
+                    name = _message(ev, "a feature name").decode("utf-8")
                 elif ek == 2:
-                    value = ev
+                    value = _message(ev, "a Feature")
             if name is None:
                 raise ValueError("protobuf Features map entry without a key")
             out[name] = _decode_feature(value)
