@@ -130,7 +130,9 @@ def _fields(buf: bytes) -> Iterator[tuple[int, int, bytes | int]]:
 def _message(value: bytes | int, what: str) -> bytes:
     """A field that must hold a nested message or bytes: a varint in its place means the record is corrupt."""
     if not isinstance(value, bytes):
-        raise ValueError(f"corrupt tf.train.Example: {what} is a varint where a length-delimited field belongs")
+        raise ValueError(
+            f"corrupt tf.train.Example: {what} is a varint where a length-delimited field belongs"
+        )
     return value
 
 
@@ -143,8 +145,8 @@ def _decode_feature(buf: bytes) -> list[bytes] | np.ndarray:
         if number == 2:  # FloatList
             parts = []
             for k, _wire, v in _fields(value):
-                if k == 1:
-                    parts.append(np.frombuffer(_message(v, "a FloatList entry"), dtype="<f4"))  # packed (wire 2) or one fixed32 (wire 5)
+                if k == 1:  # packed (wire 2) or one fixed32 (wire 5)
+                    parts.append(np.frombuffer(_message(v, "a FloatList entry"), dtype="<f4"))
             return np.concatenate(parts) if parts else np.zeros(0, np.float32)
         if number == 3:  # Int64List
             vals: list[int] = []
