@@ -220,6 +220,14 @@ def train(policy: str, args, out: Path) -> tuple[Path, float]:
 
 def evaluate(policy: str, ckpt: Path, args, out: Path) -> dict:
     eval_dir = out / policy / "eval"
+    info_path = eval_dir / "eval_info.json"
+    if args.reuse and info_path.is_file():
+        overall = json.loads(info_path.read_text())["overall"]
+        # a policy retrained after its evaluation, or a different episode count, is evaluated again
+        newer = info_path.stat().st_mtime > (ckpt / "model.safetensors").stat().st_mtime
+        if newer and int(overall["n_episodes"]) == args.episodes:
+            print(f"[{policy}] reusing the evaluation in {info_path}", flush=True)
+            return _eval_row(info_path, float(overall["eval_s"]))
     if eval_dir.exists():
         shutil.rmtree(eval_dir)
     batch = min(10, args.episodes)
@@ -235,9 +243,12 @@ def evaluate(policy: str, ckpt: Path, args, out: Path) -> dict:
         cmd.append(f"--env.episode_length={args.episode_length}")
     print(f"[{policy}] evaluating {args.episodes} episodes ...", flush=True)
     seconds = run(cmd, out / policy / "eval.log", timeout=None)
-    info_path = eval_dir / "eval_info.json"
     if not info_path.is_file():
         raise RuntimeError(f"[{policy}] lerobot-eval wrote no {info_path}; see {out / policy / 'eval.log'}")
+    return _eval_row(info_path, seconds)
+
+
+def _eval_row(info_path: Path, seconds: float) -> dict:
     overall = json.loads(info_path.read_text())["overall"]
     return {
         "avg_max_reward": float(overall["avg_max_reward"]),
@@ -352,7 +363,8 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument(
         "--reuse",
         action="store_true",
-        help="keep finished training runs under --out (train time from their record)",
+        help="keep finished training runs and evaluations under --out (times from their records); "
+        "a policy retrained since its evaluation is evaluated again",
     )
     parser.add_argument(
         "--overwrite", action="store_true", help="delete and redo existing training runs under --out"

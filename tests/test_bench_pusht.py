@@ -42,3 +42,12 @@ def test_bench_smoke_writes_table_and_json(tmp_path_factory, tmp_path):
     # a second run refuses to overwrite finished training unless told
     again = subprocess.run(cmd, env=hf_env(tmp_path), capture_output=True, text=True, timeout=120, cwd=REPO)
     assert again.returncode != 0 and "--reuse" in again.stderr
+
+    # --reuse keeps both the training and the evaluation of a finished run, and composes the same table
+    reused = subprocess.run(
+        [*cmd, "--reuse"], env=hf_env(tmp_path), capture_output=True, text=True, timeout=300, cwd=REPO
+    )
+    assert reused.returncode == 0, reused.stderr[-3000:]
+    assert "[sfm] reusing the evaluation" in reused.stdout and "[act] reusing" in reused.stdout
+    again_rows = {r["policy"]: r for r in json.loads((out / "results.json").read_text())["results"]}
+    assert again_rows["sfm"]["avg_max_reward"] == rows["sfm"]["avg_max_reward"]

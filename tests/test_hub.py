@@ -177,10 +177,12 @@ def test_library_as_its_own_repo_initialises_a_new_policy(tmp_path, offline_hub)
     source = make_policy(seed=0)
     with torch.no_grad():
         source.model.dictionary.atoms.normal_()
+        source.frame_scale.fill_(0.37)  # as if measured on its training data
     lay_out_cache(offline_hub, "someone/sfm-library", source.primitive_library().save(tmp_path / "lib"))
     fresh = make_policy(seed=1, init_library="someone/sfm-library")
     torch.testing.assert_close(fresh.model.dictionary.atoms, source.model.dictionary.atoms)
     assert bool(fresh.atoms_initialized), "no data seeding over the library's atoms"
+    assert float(fresh.frame_scale) == pytest.approx(0.37), "the atoms keep their units"
     fresh.train()
     before = fresh.model.dictionary.atoms.detach().clone()
     batch = {

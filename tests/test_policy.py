@@ -160,14 +160,27 @@ def test_predict_chunk_and_select_action_queue():
     assert len(calls) == 2, "a new chunk every n_action_steps (4) calls"
 
 
-def test_relative_frame_round_trips():
-    policy = make_policy()
-    assert policy.config.relative_actions
+@pytest.mark.parametrize("frame", ["relative", "displacement", "absolute"])
+def test_action_frames_round_trip_and_calibrate_on_the_first_batch(frame):
+    policy = make_policy(action_frame=frame)
+    assert policy.config.relative_actions == (frame != "absolute")
     batch = train_batch()
+    policy.train()
+    policy.forward(batch)  # first batch: measures frame_scale, seeds the atoms
+    scale = float(policy.frame_scale)
     x = policy._to_model_frame(batch["action"], batch)
-    assert x.shape == (4, 2, 8)
+    assert x.shape == (4, 2, 8) and scale != 1.0
+    valid = ~batch["action_is_pad"]
+    rms = float(x.transpose(1, 2)[valid].pow(2).mean().sqrt())
+    assert abs(rms - 1.0) < 1e-4, "model-frame values have unit RMS on the calibration batch"
     torch.testing.assert_close(policy._from_model_frame(x, batch), batch["action"])
-    assert not make_policy(action_frame="absolute").config.relative_actions
+    state = batch["observation.state"][:, -1]
+    if frame == "displacement":  # step 0 is the move from the current state, the rest step to step
+        torch.testing.assert_close(x[:, :, 0] * scale, batch["action"][:, 0] - state)
+        torch.testing.assert_close(x[:, :, 1:] * scale, batch["action"].diff(dim=1).transpose(1, 2))
+    policy.forward(batch)
+    assert float(policy.frame_scale) == scale, "measured once, kept afterwards (and saved with the weights)"
+    assert policy.primitive_library().scale == pytest.approx(scale)
 
 
 def test_image_policy_trains_and_predicts():

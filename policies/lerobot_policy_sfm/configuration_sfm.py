@@ -9,7 +9,7 @@ from lerobot.optim.optimizers import AdamWConfig
 from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
-ACTION_FRAMES = ("relative", "absolute")
+ACTION_FRAMES = ("relative", "displacement", "absolute")
 
 
 @PreTrainedConfig.register_subclass("sfm")
@@ -56,7 +56,10 @@ class SFMConfig(PreTrainedConfig):
             policy is built by ``make_policy`` (for the model card and the library's provenance).
         action_frame: ``"relative"``: the model composes actions minus the current normalized
             ``observation.state`` (when the two have the same size; otherwise absolute);
-            ``"absolute"``: the normalized actions themselves. Default ``"relative"``.
+            ``"displacement"``: per-step differences of those (atoms are translation-invariant pieces
+            of motion, the chunk is their cumulative sum from the state); ``"absolute"``: the
+            normalized actions themselves. Either way divided by a scale measured on the first
+            training batch (``frame_scale``, saved with the weights). Default ``"relative"``.
         vision_backbone: torchvision ResNet used for image features. Default ``"resnet18"``.
         pretrained_backbone_weights: torchvision weight name (e.g. ``"ResNet18_Weights.IMAGENET1K_V1"``,
             needs a network or a filled torch cache); None = random init. Default None.
@@ -151,10 +154,10 @@ class SFMConfig(PreTrainedConfig):
 
     @property
     def relative_actions(self) -> bool:
-        """True when actions are composed relative to the current state (the frame asked, dims equal)."""
+        """True when actions are composed relative to the current state (the frame asks, dims equal)."""
         state, action = self.robot_state_feature, self.action_feature
         return (
-            self.action_frame == "relative"
+            self.action_frame in ("relative", "displacement")
             and state is not None
             and action is not None
             and tuple(state.shape) == tuple(action.shape)

@@ -89,6 +89,9 @@ class SFMPolicy(PreTrainedPolicy):
         # saved with the weights, so that a resumed run does not re-seed its atoms
         seeded = not config.init_atoms_from_data or config.init_library is not None
         self.register_buffer("atoms_initialized", torch.tensor(seeded))
+        # Normalized action units per model unit: the RMS of the first training batch in the model's
+        # frame, so that the energy weights and the matching scale see O(1) values whatever the frame.
+        self.register_buffer("frame_scale", torch.tensor(1.0))
         if config.init_library is not None and not _LOADING_PRETRAINED.get():
             self._init_from_library(config.init_library)
         self.last_events: list[list[Event]] | None = None
@@ -121,16 +124,26 @@ class SFMPolicy(PreTrainedPolicy):
                 f"{tuple(actions.shape)}: the dataset's actions do not match the policy's output feature"
             )
         check_finite(ACTION, actions)
-        x = self._to_model_frame(actions, batch)
         pad = batch.get(f"{ACTION}_is_pad")
         valid = None if pad is None else ~pad.bool()
         if self.training and not bool(self.atoms_initialized):
-            self.model.dictionary.init_from_segments(x, valid)
-            self._sync_atoms_across_processes()
-            self.atoms_initialized.fill_(True)
+            self._calibrate(actions, batch, valid)
+        x = self._to_model_frame(actions, batch)
         loss, parts = self.model.loss(x, valid, self._context(batch))
         info = {k: float(v.detach().float().mean()) for k, v in parts.items()}
         return (loss.mean() if reduction == "mean" else loss), info
+
+    @torch.no_grad()
+    def _calibrate(self, actions: Tensor, batch: dict[str, Tensor], valid: Tensor | None) -> None:
+        """First training batch: measure the frame's scale, then seed every atom with a real segment."""
+        self.frame_scale.fill_(1.0)
+        raw = self._to_model_frame(actions, batch)
+        keep = torch.ones(raw.shape[0], raw.shape[2], dtype=torch.bool) if valid is None else valid
+        values = raw.transpose(1, 2)[keep.to(raw.device)]
+        self.frame_scale.fill_(float(values.pow(2).mean().sqrt().clamp(min=1e-6)) if values.numel() else 1.0)
+        self.model.dictionary.init_from_segments(raw / self.frame_scale, valid)
+        self._sync_atoms_across_processes()
+        self.atoms_initialized.fill_(True)
 
     @torch.no_grad()
     def _sync_atoms_across_processes(self) -> None:
@@ -138,7 +151,8 @@ class SFMPolicy(PreTrainedPolicy):
         batch; DDP averages gradients but never re-syncs parameters, so take rank 0's atoms everywhere."""
         dist = torch.distributed
         if dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1:
-            for tensor in (self.model.dictionary.atoms, self.model.dictionary.width_logits):
+            d = self.model.dictionary
+            for tensor in (d.atoms, d.width_logits, self.frame_scale):
                 dist.broadcast(tensor.data, src=0)
 
     @torch.no_grad()
@@ -212,19 +226,24 @@ class SFMPolicy(PreTrainedPolicy):
         return torch.cat(parts, dim=1).to(self.model.dictionary.atoms.dtype)
 
     def _anchor(self, batch: dict[str, Tensor]) -> Tensor | None:
-        """``(B, A)``: the current normalized state in the relative frame, else None."""
+        """``(B, A)``: the current normalized state when actions are composed relative to it, else None."""
         return self._steps(batch, OBS_STATE, 1)[:, -1] if self.config.relative_actions else None
 
     def _to_model_frame(self, actions: Tensor, batch: dict[str, Tensor]) -> Tensor:
-        """``(B, T, A)`` normalized actions to the model's ``(B, A, T)``."""
+        """``(B, T, A)`` normalized actions to the model's ``(B, A, T)``: minus the anchor, per-step
+        differences in the displacement frame, divided by ``frame_scale``."""
         anchor = self._anchor(batch)
         if anchor is not None:
             actions = actions - anchor[:, None]
-        return actions.transpose(1, 2).to(self.model.dictionary.atoms.dtype)
+        if self.config.action_frame == "displacement":  # step 0 moves from the anchor (or the origin)
+            actions = actions.diff(dim=1, prepend=torch.zeros_like(actions[:, :1]))
+        return (actions / self.frame_scale).transpose(1, 2).to(self.model.dictionary.atoms.dtype)
 
     def _from_model_frame(self, x: Tensor, batch: dict[str, Tensor]) -> Tensor:
         """The model's ``(B, A, T)`` to ``(B, T, A)`` normalized actions."""
-        actions = x.transpose(1, 2)
+        actions = x.transpose(1, 2) * self.frame_scale
+        if self.config.action_frame == "displacement":
+            actions = actions.cumsum(dim=1)
         anchor = self._anchor(batch)
         return actions if anchor is None else actions + anchor[:, None]
 
@@ -296,20 +315,26 @@ class SFMPolicy(PreTrainedPolicy):
             library = load_library(source)
         except ValueError as err:
             raise ValueError(f"--policy.init_library={source!r}: {err}") from err
-        if library.frame != "position":
+        frame = self._library_frame()
+        if library.frame != frame:
             raise ValueError(
-                f"--policy.init_library={source!r} composes in the {library.frame!r} frame; the SFM policy "
-                "composes action chunks in the 'position' frame (normalized actions, relative to the state "
-                "or absolute): use a library saved by SFMPolicy.primitive_library()"
+                f"--policy.init_library={source!r} composes in the {library.frame!r} frame; this policy "
+                f"(action_frame={self.config.action_frame!r}) composes action chunks in the {frame!r} frame: "
+                "use a library saved by SFMPolicy.primitive_library() of a policy with the same action_frame"
             )
         try:
             library.load_into(self.model.dictionary)
         except ValueError as err:
             raise ValueError(f"--policy.init_library={source!r}: {err}") from err
+        self.frame_scale.fill_(library.scale)
         self.atoms_initialized.fill_(True)
 
+    def _library_frame(self) -> str:
+        return "displacement" if self.config.action_frame == "displacement" else "position"
+
     def primitive_library(self) -> PrimitiveLibrary:
-        """The learned atoms as a stand-alone ``PrimitiveLibrary`` (normalized action units, scale 1)."""
+        """The learned atoms as a stand-alone ``PrimitiveLibrary`` (scale: normalized action units per
+        model unit)."""
         cfg = self.config
 
         def spec(features):
@@ -318,13 +343,15 @@ class SFMPolicy(PreTrainedPolicy):
         info = {
             "policy": self.name,
             "dataset_repo_id": cfg.dataset_repo_id,
-            "action_frame": "relative" if cfg.relative_actions else "absolute",
+            "action_frame": cfg.action_frame if cfg.relative_actions else "absolute",
             "units": "normalized actions (the policy's normalizer, min/max to [-1, 1])",
             "chunk_size": cfg.chunk_size,
             "n_obs_steps": cfg.n_obs_steps,
             "features": {"input": spec(cfg.input_features), "output": spec(cfg.output_features)},
         }
-        return PrimitiveLibrary.from_dictionary(self.model.dictionary, frame="position", scale=1.0, info=info)
+        return PrimitiveLibrary.from_dictionary(
+            self.model.dictionary, frame=self._library_frame(), scale=float(self.frame_scale), info=info
+        )
 
     def push_library_to_hub(self, repo_id: str, private: bool = False, token: str | None = None) -> str:
         """Upload the primitive library alone as its own Hub repo (``ConnectionError`` when offline)."""
