@@ -1,10 +1,11 @@
-"""The ``sfm`` command: ``sfm demo`` (the main job) and ``sfm plot`` (pictures of a library)."""
+"""The ``sfm`` command: ``sfm demo`` (the main job) and ``sfm plot`` (pictures of a library or of saved results)."""
 
 from __future__ import annotations
 
 import argparse
 import sys
 from dataclasses import fields
+from pathlib import Path
 
 
 def _demo(args: argparse.Namespace) -> int:
@@ -26,12 +27,35 @@ def _demo(args: argparse.Namespace) -> int:
     return 0
 
 
-def _plot(args: argparse.Namespace) -> int:
-    from .library import load_library
-    from .viz import plot_library
+def _library_source(source: str) -> str:
+    """Where the library of ``source`` lives: a policy checkpoint keeps it in ``primitive_library/``.
 
-    lib = load_library(args.library)
-    path = plot_library(lib.effective_atoms, lib.integer_widths, args.out, lib.frame, lib.usage)
+    Accepts a library directory or Hub id (returned as is), a LeRobot ``pretrained_model`` folder, or
+    a checkpoint folder holding ``pretrained_model/`` (``checkpoints/last``).
+    """
+    from .hub import LIBRARY_DIR
+
+    path = Path(source)
+    for candidate in (path / LIBRARY_DIR, path / "pretrained_model" / LIBRARY_DIR):
+        if candidate.is_dir():
+            return str(candidate)
+    return source
+
+
+def _plot(args: argparse.Namespace) -> int:
+    from . import viz
+    from .library import load_library
+
+    source = Path(args.source)
+    if source.is_file():  # a benchmark's --save-forecasts file: forecasts or real vs generated
+        saved = viz.load_saved(source)
+        out = args.out or ("generated.png" if saved["kind"] == "generation" else "forecasts.png")
+        path = viz.plot_saved(saved, out, max_panels=args.panels)
+    else:
+        lib = load_library(_library_source(args.source))
+        path = viz.plot_library(
+            lib.effective_atoms, lib.integer_widths, args.out or "library.png", lib.frame, lib.usage
+        )
     print(f"wrote {path}")
     return 0
 
@@ -49,9 +73,21 @@ def main(argv: list[str] | None = None) -> int:
     demo.add_argument("--seed", type=int)
     demo.add_argument("--no-progress", action="store_true", help="no progress bar")
     demo.set_defaults(func=_demo)
-    plot = sub.add_parser("plot", help="draw a primitive library (a directory or a Hub repo id)")
-    plot.add_argument("library")
-    plot.add_argument("--out", default="library.png")
+    plot = sub.add_parser(
+        "plot",
+        help="draw a primitive library (a directory, a Hub repo id, or a policy checkpoint folder) or a "
+        "benchmark's saved forecasts (.npz from --save-forecasts)",
+    )
+    plot.add_argument(
+        "source",
+        metavar="SOURCE",
+        help="library directory or Hub id; policy pretrained_model/ (or its checkpoint) folder; forecasts .npz",
+    )
+    plot.add_argument(
+        "--out",
+        help="PNG to write (default: library.png, forecasts.png or generated.png in the current folder)",
+    )
+    plot.add_argument("--panels", type=int, default=6, help="windows drawn from a forecasts file")
     plot.set_defaults(func=_plot)
     args = parser.parse_args(argv)
     try:

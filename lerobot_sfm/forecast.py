@@ -3,16 +3,25 @@
 The timeline covers the observed prefix and the future (``L = T_obs + T_pred``) in the chosen
 frame, anchored at the last observed point; the context ``h`` is the observed prefix in that
 frame. Errors are reported on the future part, in physical units.
+
+``method="dense"`` swaps the joint model for :class:`lerobot_sfm.dense.DenseFlowModel` (the same
+flow network on coordinates, no primitives) behind the same frames, context and prefix anchoring,
+so the benchmarks compare the two on equal terms.
 """
 
 from __future__ import annotations
 
+from dataclasses import fields
+
 import torch
 from torch import Tensor
 
+from .dense import DenseFlowConfig, DenseFlowModel
 from .frames import check_frame, frame_scale, from_frame, to_frame
 from .model import SFMModel, SFMModelConfig, check_finite
 from .train import fit
+
+METHODS = ("sfm", "dense")
 
 
 def constant_velocity(observed: Tensor, pred_len: int) -> Tensor:
@@ -30,7 +39,10 @@ class Forecaster:
         obs_len, pred_len: the split of every window.
         frame: ``"position"`` or ``"displacement"``.
         scale: physical units per model unit (default: measured on the training windows).
-        model: overrides of :class:`SFMModelConfig` fields (``num_atoms``, ``max_atom_len``, ...).
+        method: ``"sfm"`` (:class:`SFMModel`) or ``"dense"`` (:class:`DenseFlowModel`, the ablation
+            without primitives).
+        model: overrides of :class:`SFMModelConfig` fields (``num_atoms``, ``max_atom_len``, ...),
+            or of :class:`DenseFlowConfig` fields for ``method="dense"``.
     """
 
     def __init__(
@@ -40,17 +52,35 @@ class Forecaster:
         pred_len: int,
         frame: str = "displacement",
         scale: float | None = None,
+        method: str = "sfm",
         **model: object,
     ) -> None:
         check_frame(frame)
+        if method not in METHODS:
+            raise ValueError(f"unknown method {method!r}: use one of {METHODS}")
         if obs_len < 2:
             raise ValueError(
                 f"obs_len must be >= 2 (constant velocity and the frames need two points), got {obs_len}"
             )
         self.obs_len, self.pred_len, self.frame, self.scale = obs_len, pred_len, frame, scale
+        self.method = method
         length = obs_len + pred_len
-        self.config = SFMModelConfig(channels=channels, length=length, cond_dim=channels * obs_len, **model)
-        self.model = SFMModel(self.config)
+        if method == "sfm":
+            self.config = SFMModelConfig(
+                channels=channels, length=length, cond_dim=channels * obs_len, **model
+            )
+            self.model = SFMModel(self.config)
+        else:
+            allowed = {f.name for f in fields(DenseFlowConfig)} - {"channels", "length", "cond_dim"}
+            unknown = sorted(set(model) - allowed)
+            if unknown:
+                raise ValueError(
+                    f"method='dense' has no primitives: {unknown} do not apply; it takes {sorted(allowed)}"
+                )
+            self.config = DenseFlowConfig(
+                channels=channels, length=length, cond_dim=channels * obs_len, **model
+            )
+            self.model = DenseFlowModel(self.config)
 
     @property
     def anchor_index(self) -> int:
@@ -85,20 +115,24 @@ class Forecaster:
         seed: int = 0,
         progress: bool = True,
     ) -> list[dict[str, float]]:
-        """Fit the dictionary and the flow jointly on physical windows ``(N, C, T_obs + T_pred)``."""
+        """Fit the dictionary and the flow jointly on physical windows ``(N, C, T_obs + T_pred)``.
+
+        ``method="dense"`` fits the flow alone (there is no dictionary to seed from segments).
+        """
         self._check(windows, self.obs_len + self.pred_len, "training windows")
         torch.manual_seed(seed)
         if self.scale is None:
             self.scale = frame_scale(windows, self.anchor_index, self.frame)
         y, valid, cond = self.encode(windows)
-        self.model.dictionary.init_from_segments(y, valid, generator=torch.Generator().manual_seed(seed))
+        if self.method == "sfm":
+            self.model.dictionary.init_from_segments(y, valid, generator=torch.Generator().manual_seed(seed))
         gen = torch.Generator().manual_seed(seed + 1)
 
         def loss_fn(step: int):
             idx = torch.randint(len(y), (batch_size,), generator=gen)
             return self.model.loss(y[idx], valid[idx], cond[idx])
 
-        return fit(self.model, loss_fn, steps, lr=lr, progress=progress, desc="sfm")
+        return fit(self.model, loss_fn, steps, lr=lr, progress=progress, desc=self.method)
 
     @torch.no_grad()
     def predict(
@@ -113,7 +147,8 @@ class Forecaster:
 
         ``deterministic`` integrates from ``Z_0 = 0``. ``anchor_prefix`` fixes the onsets of the
         observed part to the events the dictionary side finds there, so the flow only places the
-        events of the future around them (the prefix anchors the placement).
+        events of the future around them (the prefix anchors the placement). For
+        ``method="dense"`` it fixes the observed coordinates themselves.
         """
         self._check(observed, self.obs_len, "observed prefix")
         if self.scale is None:
@@ -122,12 +157,16 @@ class Forecaster:
         padded = torch.cat([observed, observed[..., -1:].expand(-1, -1, self.pred_len)], dim=-1)
         y, valid, cond = self.encode(padded)
         if anchor_prefix:
-            valid[:, self.obs_len :] = False
-            sampling["known"] = self.model.infer_placement(y, valid, sample=False)
+            if self.method == "sfm":
+                valid[:, self.obs_len :] = False
+                sampling["known"] = self.model.infer_placement(y, valid, sample=False)
+            else:
+                sampling["known"] = y  # the future part is padding; known_mask leaves it to the flow
             steps = torch.arange(self.config.length)
             sampling["known_mask"] = (steps < self.obs_len)[None, None].expand(len(y), 1, -1)
         if deterministic:
-            shape = (observed.shape[0] * num_samples, self.model.dictionary.num_atoms, self.config.length)
+            rows = self.model.dictionary.num_atoms if self.method == "sfm" else self.config.channels
+            shape = (observed.shape[0] * num_samples, rows, self.config.length)
             sampling["noise"] = torch.zeros(shape)
         gen = self.model.generate(cond, num_samples, **sampling)  # (B, S, C, L)
         anchor = observed[..., -1][:, None].expand(-1, num_samples, -1)
@@ -137,6 +176,10 @@ class Forecaster:
     @torch.no_grad()
     def reconstruct(self, windows: Tensor) -> tuple[Tensor, Tensor]:
         """Dictionary-side reconstruction of physical windows and their binary placements."""
+        if self.method != "sfm":
+            raise ValueError(
+                f"reconstruct needs a primitive dictionary; method={self.method!r} has none (use method='sfm')"
+            )
         self._check(windows, self.obs_len + self.pred_len, "windows")
         y, valid, _ = self.encode(windows)
         events = self.model.infer_placement(y, valid, sample=False)

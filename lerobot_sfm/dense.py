@@ -1,0 +1,319 @@
+"""The dense flow-matching ablation: the same flow network generating coordinates, no primitives.
+
+The paper's "without primitives" row, and the baseline of benchmarks B2 and B3. Everything that is
+not the dictionary is kept from :mod:`lerobot_sfm.flow` and :class:`lerobot_sfm.model.SFMModel`,
+so that a gap between the two measures what composing from atoms buys, not a change of network:
+
+    Z_t = (1 - t) Z_0 + t x,    Z_0 ~ N(0, sigma^2 I),    target velocity  x - Z_0
+
+on the ``(C, L)`` trajectory itself. Tokens are the ``L`` time steps
+(``Linear(C -> dim) + position + MLP(t)``) instead of the ``M`` atoms; the AdaLN blocks, the
+conditioning on time, context (a learned null context for classifier-free dropout) and timeline
+length, the zero-initialised output head, the guidance rule and the ODE solver are the shared ones.
+The loss is the flow-matching MSE on valid steps only, so padded or undefined steps (step 0 of the
+displacement frame) train nothing.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+from torch import Tensor, nn
+
+from .flow import AdaLNBlock, guided, integrate, interpolate, sinusoidal
+from .model import check_finite
+
+
+@dataclass
+class DenseFlowConfig:
+    """Sizes of the dense flow; the fields it shares with :class:`SFMModelConfig` mean the same.
+
+    Attributes:
+        channels: ``C``, coordinates per step.
+        length: ``L``, the timeline (one token per step).
+        cond_dim: size of the conditioning features (0: unconditional generation only).
+        dim, depth, heads: the velocity network's transformer.
+        context_hidden: width of the context encoder MLP.
+        sigma: std of the flow's source noise ``Z_0``.
+        p_uncond: probability of dropping the context in training (for guidance).
+        guidance: classifier-free guidance scale at sampling (1: no guidance).
+        sample_steps: ODE steps at sampling.
+        sampler: ``"euler"`` or ``"heun"``.
+    """
+
+    channels: int
+    length: int
+    cond_dim: int = 0
+    dim: int = 128
+    depth: int = 3
+    heads: int = 4
+    context_hidden: int = 256
+    sigma: float = 1.0
+    p_uncond: float = 0.1
+    guidance: float = 1.0
+    sample_steps: int = 10
+    sampler: str = "euler"
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        """Raise ``ValueError`` naming the field to change when the sizes cannot work together."""
+        if self.channels < 1:
+            raise ValueError(f"channels must be >= 1, got {self.channels}")
+        if self.length < 1:
+            raise ValueError(f"length must be >= 1, got {self.length}")
+        if self.sampler not in ("euler", "heun"):
+            raise ValueError(f"sampler must be 'euler' or 'heun', got {self.sampler!r}")
+        if self.dim % self.heads:
+            raise ValueError(f"dim ({self.dim}) must be divisible by heads ({self.heads})")
+        if self.sample_steps < 1:
+            raise ValueError(f"sample_steps must be >= 1, got {self.sample_steps}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+class DenseVelocityNet(nn.Module):
+    """``v_theta(Z_t, t, h)``: ``(B, C, L)`` noisy coordinates to ``(B, C, L)`` velocities.
+
+    Mirrors :class:`lerobot_sfm.flow.VelocityNet` with time steps for tokens: the per-atom duration
+    and shape embeddings become a per-step position embedding (fixed sinusoid, learned projection).
+    """
+
+    def __init__(
+        self, length: int, channels: int, dim: int = 128, depth: int = 3, heads: int = 4, cond_dim: int = 0
+    ) -> None:
+        super().__init__()
+        self.length, self.dim = length, dim
+        self.step_in = nn.Linear(channels, dim)
+        self.register_buffer(
+            "positions",
+            sinusoidal(torch.arange(length, dtype=torch.float32), dim, 2 * length),
+            persistent=False,
+        )
+        self.position = nn.Linear(dim, dim)
+        self.time = nn.Sequential(nn.Linear(dim, dim), nn.SiLU(), nn.Linear(dim, dim))
+        self.timeline = nn.Linear(dim, dim)
+        self.context = nn.Linear(cond_dim, dim) if cond_dim > 0 else None
+        self.null_context = nn.Parameter(torch.zeros(dim))
+        self.blocks = nn.ModuleList(AdaLNBlock(dim, heads) for _ in range(depth))
+        self.norm_out = nn.LayerNorm(dim, elementwise_affine=False)
+        self.modulation_out = nn.Linear(dim, 2 * dim)
+        self.head = nn.Linear(dim, channels)
+        for layer in (self.modulation_out, self.head):
+            nn.init.zeros_(layer.weight)
+            nn.init.zeros_(layer.bias)
+
+    def condition(self, t: Tensor, context: Tensor | None, drop: Tensor | None, valid_len: Tensor) -> Tensor:
+        """``(B, dim)`` AdaLN condition from time, context (or null where ``drop``), timeline length."""
+        c = self.time(sinusoidal(t * 1000, self.dim)) + self.timeline(
+            sinusoidal(valid_len, self.dim, 2 * self.length)
+        )
+        if context is None or self.context is None:
+            return c + self.null_context
+        h = self.context(context)
+        if drop is not None:
+            h = torch.where(drop[:, None], self.null_context.expand_as(h), h)
+        return c + h
+
+    def forward(
+        self,
+        z_t: Tensor,
+        t: Tensor,
+        context: Tensor | None = None,
+        drop: Tensor | None = None,
+        valid_len: Tensor | None = None,
+    ) -> Tensor:
+        b = z_t.shape[0]
+        if valid_len is None:
+            valid_len = torch.full((b,), float(self.length), device=z_t.device)
+        cond = self.condition(t, context, drop, valid_len)
+        tokens = (
+            self.step_in(z_t.transpose(1, 2))
+            + self.position(self.positions)[None]
+            + self.time(sinusoidal(t * 1000, self.dim))[:, None]
+        )
+        for block in self.blocks:
+            tokens = block(tokens, cond)
+        shift, scale = self.modulation_out(cond)[:, None].chunk(2, dim=-1)
+        return self.head(self.norm_out(tokens) * (1 + scale) + shift).transpose(1, 2)
+
+
+def timeline_length(valid: Tensor) -> Tensor:
+    """``(B,)`` steps up to the last valid one: the length signal :class:`SFMModel` conditions on."""
+    steps = torch.arange(valid.shape[-1], device=valid.device)
+    return (valid * (steps + 1)).amax(-1).to(torch.float32)
+
+
+class DenseFlowModel(nn.Module):
+    """Flow matching directly on coordinates ``(B, C, L)``, with :class:`SFMModel`'s interface.
+
+    ``loss`` and ``generate`` take and return what :class:`SFMModel`'s do (trajectories in the
+    model's frame), so :class:`lerobot_sfm.forecast.Forecaster` and the benchmarks swap one for the
+    other. There is no dictionary: no placements, no ``reconstruct``, no pruning.
+    """
+
+    def __init__(self, config: DenseFlowConfig) -> None:
+        super().__init__()
+        config.validate()
+        self.config = c = config
+        self.context_encoder = (
+            nn.Sequential(
+                nn.Linear(c.cond_dim, c.context_hidden),
+                nn.GELU(),
+                nn.Linear(c.context_hidden, c.context_hidden),
+                nn.GELU(),
+                nn.Linear(c.context_hidden, c.dim),
+            )
+            if c.cond_dim > 0
+            else None
+        )
+        self.velocity = DenseVelocityNet(
+            c.length, c.channels, c.dim, c.depth, c.heads, cond_dim=c.dim if c.cond_dim else 0
+        )
+
+    # ----------------------------------------------------------------------------- input checks
+    def check_inputs(
+        self, x: Tensor | None = None, valid: Tensor | None = None, cond: Tensor | None = None
+    ) -> None:
+        """Raise ``ValueError`` naming the problem for a trajectory batch of the wrong kind."""
+        c = self.config
+        if x is not None:
+            if x.dim() != 3:
+                raise ValueError(
+                    f"trajectories must be (batch, channels, length) = (B, {c.channels}, {c.length}), "
+                    f"got rank {x.dim()} shape {tuple(x.shape)}"
+                )
+            if x.shape[1] != c.channels:
+                raise ValueError(
+                    f"trajectories have {x.shape[1]} coordinates but the model generates {c.channels}: "
+                    f"build the model with channels={x.shape[1]} or select the matching features"
+                )
+            if x.shape[2] != c.length:
+                raise ValueError(
+                    f"trajectories have {x.shape[2]} steps but the timeline is length={c.length}; pad "
+                    f"shorter ones and pass a validity mask"
+                )
+            check_finite("trajectory", x)
+        if valid is not None and x is not None and valid.shape != (x.shape[0], x.shape[2]):
+            raise ValueError(f"valid must be (B, L) = {(x.shape[0], x.shape[2])}, got {tuple(valid.shape)}")
+        if cond is not None:
+            if c.cond_dim == 0:
+                raise ValueError("this model is unconditional (cond_dim=0) but a context was given")
+            if cond.dim() != 2 or cond.shape[1] != c.cond_dim:
+                raise ValueError(f"context must be (B, {c.cond_dim}), got {tuple(cond.shape)}")
+            check_finite("context", cond)
+
+    # ----------------------------------------------------------------------------- flow
+    def encode_context(self, cond: Tensor | None) -> Tensor | None:
+        return None if cond is None or self.context_encoder is None else self.context_encoder(cond)
+
+    def velocity_field(
+        self,
+        z: Tensor,
+        t: Tensor,
+        h: Tensor | None,
+        drop: Tensor | None = None,
+        valid_len: Tensor | None = None,
+    ) -> Tensor:
+        return self.velocity(z, t, h, drop, valid_len)
+
+    def loss(
+        self, x: Tensor, valid: Tensor | None = None, cond: Tensor | None = None
+    ) -> tuple[Tensor, dict[str, Tensor]]:
+        """Flow-matching MSE per trajectory ``(B,)`` over valid steps, and its parts (each ``(B,)``).
+
+        ``endpoint`` is the squared error of the one-step estimate ``Z_t + (1 - t) v`` against
+        ``x``: the dense counterpart of ``psi_rec``, logged only.
+        """
+        c = self.config
+        self.check_inputs(x, valid, cond)
+        b = x.shape[0]
+        valid = torch.ones(b, c.length, dtype=torch.bool, device=x.device) if valid is None else valid.bool()
+        mask = valid[:, None].to(x.dtype)
+        count = valid.sum(-1).clamp(min=1) * c.channels
+        z0 = c.sigma * torch.randn_like(x)
+        t = torch.rand(b, device=x.device)
+        z_t, v_target = interpolate(z0, x, t)
+        h = self.encode_context(cond)
+        drop = torch.rand(b, device=x.device) < c.p_uncond if h is not None else None
+        v = self.velocity_field(z_t, t, h, drop, timeline_length(valid))
+        fm = ((v - v_target) ** 2 * mask).sum((1, 2)) / count
+        with torch.no_grad():
+            x_end = z_t + (1 - t)[:, None, None] * v
+            end = ((x_end - x) ** 2 * mask).sum((1, 2)) / count
+        return fm, {"flow": fm, "endpoint": end}
+
+    # ----------------------------------------------------------------------------- sampling
+    @torch.no_grad()
+    def generate(
+        self,
+        cond: Tensor | None = None,
+        num_samples: int = 1,
+        noise: Tensor | None = None,
+        steps: int | None = None,
+        sampler: str | None = None,
+        guidance: float | None = None,
+        valid_len: Tensor | None = None,
+        batch_size: int | None = None,
+        known: Tensor | None = None,
+        known_mask: Tensor | None = None,
+    ) -> Tensor:
+        """Sampled trajectories ``(B, num_samples, C, L)`` in the model's frame.
+
+        ``noise`` ``(B * num_samples, C, L)`` fixes ``Z_0`` (zeros: the deterministic sample);
+        samples of one context are consecutive rows. ``known`` ``(B, C, L)`` coordinates with
+        ``known_mask`` ``(B, 1, L)`` fix those steps (an observed prefix) by replacement along the
+        path, as :meth:`SFMModel.sample_placement` fixes known onsets: after the last step they
+        equal ``known`` exactly. Steps at or past ``valid_len`` ``(B * num_samples,)`` are zero.
+        """
+        c = self.config
+        self.check_inputs(cond=cond)
+        if batch_size is None:
+            batch_size = cond.shape[0] if cond is not None else 1
+        n = batch_size * num_samples
+        device = self.velocity.null_context.device
+        shape = (n, c.channels, c.length)
+        if noise is None:
+            noise = c.sigma * torch.randn(*shape, device=device)
+        elif noise.shape != shape:
+            raise ValueError(f"noise must be {shape}, got {tuple(noise.shape)}")
+        h = self.encode_context(cond)
+        if h is not None:
+            h = h.repeat_interleave(num_samples, dim=0)
+        if valid_len is None:
+            valid_len = torch.full((n,), float(c.length), device=device)
+        elif valid_len.shape != (n,):
+            raise ValueError(f"valid_len must be (B * num_samples,) = ({n},), got {tuple(valid_len.shape)}")
+        inside = (torch.arange(c.length, device=device)[None] < valid_len[:, None]).to(noise.dtype)[:, None]
+        null = torch.ones(n, dtype=torch.bool, device=device)
+
+        def velocity(z: Tensor, t: Tensor, use_null: bool) -> Tensor:
+            return self.velocity_field(z, t, h, null if use_null else None, valid_len)
+
+        project = None
+        if known is not None or known_mask is not None:
+            if known is None or known_mask is None:
+                raise ValueError("known and known_mask go together: pass both or neither")
+            if known.shape != (batch_size, c.channels, c.length):
+                raise ValueError(
+                    f"known must be (B, C, L) = {(batch_size, c.channels, c.length)}, got {tuple(known.shape)}"
+                )
+            if known_mask.shape != (batch_size, 1, c.length):
+                raise ValueError(
+                    f"known_mask must be (B, 1, L) = {(batch_size, 1, c.length)}, got {tuple(known_mask.shape)}"
+                )
+            check_finite("known", known)
+            known = known.to(noise.dtype).repeat_interleave(num_samples, dim=0)
+            keep = known_mask.bool().repeat_interleave(num_samples, dim=0)
+
+            def project(z: Tensor, t: float) -> Tensor:
+                # where, not a blend: at t = 1 the known steps are ``known`` bit for bit
+                return torch.where(keep, (1 - t) * noise + t * known, z)
+
+        scale = c.guidance if guidance is None else guidance
+        fn = guided(velocity, scale if h is not None else 1.0)
+        x = integrate(fn, noise, steps or c.sample_steps, sampler or c.sampler, project) * inside
+        return x.reshape(batch_size, num_samples, c.channels, c.length)

@@ -1,0 +1,301 @@
+"""Benchmark B2: ETH/UCY forecasting, best-of-20 minADE / minFDE in metres, sfm against its baselines.
+
+    python scripts/bench_eth_ucy.py --out runs/b2                          # all 5 scenes, 3000 steps each
+    python scripts/bench_eth_ucy.py --out runs/b2 --scenes eth hotel --steps 5000
+    python scripts/bench_eth_ucy.py --out /tmp/b2 --smoke                  # seconds: tiny model, 4 windows
+
+Protocol (``../shared/docs/BENCHMARKS.md`` B2): per scene, train on ``<root>/<scene>/train`` (the
+leave-one-scene-out split), pick the guidance scale on ``val`` (best-of-K minADE on at most
+``--val-windows`` windows; never on test), report on every window of ``test``: 20 contiguous frames of
+one pedestrian, 8 observed + 12 predicted, stride 1 (the LED / MoFlow version, test windows ETH 364,
+HOTEL 1197, UNIV 24334, ZARA1 2356, ZARA2 5910; ``--social-gan`` gives Social-GAN's version). The min
+over the samples is taken separately for ADE and FDE. Methods, in the same run on the same windows:
+constant velocity (deterministic), sfm (``Forecaster(method="sfm")``) and the dense flow-matching
+ablation (``Forecaster(method="dense")``, the same flow network on coordinates, no primitives); sfm
+and dense share the network sizes, frame, steps and seed. Writes ``results.json`` and ``results.md``
+under ``--out`` and prints the table. Evaluation runs in chunks of ``--eval-batch`` windows (UNIV).
+
+The helpers below are shared with ``bench_3d.py`` and ``bench_ablations.py`` (same folder).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import torch
+from torch import Tensor
+from tqdm.auto import tqdm
+
+from lerobot_sfm.forecast import Forecaster, constant_velocity
+from lerobot_sfm.metrics import fde_ade_ratio, min_ade, min_fde
+
+REPO = Path(__file__).resolve().parents[1]
+
+METHODS = ("constant velocity", "sfm", "dense")
+SMOKE_WINDOWS = 4  # test and validation windows per scene under --smoke
+
+
+# --------------------------------------------------------------------------------------------- CLI
+def add_common_args(p: argparse.ArgumentParser, default_steps: int = 3000) -> None:
+    """Options every forecasting benchmark shares (B2, B3, B6): training, sizes, sampling, output."""
+    p.add_argument("--out", type=Path, required=True, help="folder for results.json and results.md")
+    p.add_argument("--smoke", action="store_true", help="tiny model, few steps, a few windows (seconds)")
+    p.add_argument(
+        "--steps", type=int, default=None, help=f"training steps per model (default {default_steps})"
+    )
+    p.add_argument("--batch-size", type=int, default=64)
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--samples", type=int, default=20, help="K of best-of-K")
+    p.add_argument("--frame", default="displacement", choices=("displacement", "position"))
+    p.add_argument("--dim", type=int, default=None, help="flow transformer width (sfm and dense)")
+    p.add_argument("--depth", type=int, default=None, help="flow transformer blocks (sfm and dense)")
+    p.add_argument("--sample-steps", type=int, default=None, help="ODE steps at sampling")
+    p.add_argument("--num-atoms", type=int, default=None, help="M, sfm dictionary size")
+    p.add_argument("--max-atom-len", type=int, default=None, help="K, sfm longest atom")
+    p.add_argument("--sparse", type=float, default=1.0, help="sfm event budget weight lambda_s")
+    p.add_argument(
+        "--guidance", type=float, nargs="+", default=[1.0, 1.5], help="guidance scales, one picked on val"
+    )
+    p.add_argument("--val-windows", type=int, default=256, help="validation windows for picking guidance")
+    p.add_argument("--eval-batch", type=int, default=256, help="windows per sampling chunk")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-progress", action="store_true", help="no tqdm bars")
+    p.add_argument("--threads", type=int, default=1, help="torch threads (1: comparable, shared machines)")
+    p.set_defaults(default_steps=default_steps)
+
+
+def settings(args: argparse.Namespace) -> dict:
+    """Training and model sizes from the preset (full or smoke) and the command-line overrides.
+
+    ``net`` holds what sfm and dense share (so the gap between them is the primitives), ``sfm``
+    what only the dictionary side has.
+    """
+    if args.smoke:
+        net = dict(dim=16, depth=1, heads=2, context_hidden=32, sample_steps=2)
+        sfm = dict(num_atoms=8, max_atom_len=4, encoder_hidden=16)
+        steps = 3
+    else:
+        net = dict(dim=64, depth=2, heads=4, context_hidden=256, sample_steps=10)
+        sfm = dict(num_atoms=64, max_atom_len=8)
+        steps = args.default_steps
+    for key in ("dim", "depth", "sample_steps"):
+        if getattr(args, key) is not None:
+            net[key] = getattr(args, key)
+    for key in ("num_atoms", "max_atom_len"):
+        if getattr(args, key) is not None:
+            sfm[key] = getattr(args, key)
+    sfm["energy"] = {"sparse": args.sparse}
+    steps = args.steps if args.steps is not None else steps
+    batch = min(args.batch_size, 16) if args.smoke else args.batch_size
+    return {"steps": steps, "batch_size": batch, "lr": args.lr, "frame": args.frame, "net": net, "sfm": sfm}
+
+
+# --------------------------------------------------------------------------------------------- data
+def subsample(windows: Tensor, limit: int | None) -> Tensor:
+    """At most ``limit`` windows, evenly spread over the set (deterministic, keeps every scene part)."""
+    if limit is None or len(windows) <= limit:
+        return windows
+    return windows[torch.linspace(0, len(windows) - 1, limit).round().long()]
+
+
+# --------------------------------------------------------------------------------------------- methods
+def build(
+    method: str, channels: int, obs: int, pred: int, cfg: dict, frame: str | None = None, **overrides
+) -> Forecaster:
+    """A Forecaster of ``method`` with the shared sizes; ``overrides`` replace config fields (ablations)."""
+    kwargs = dict(cfg["net"])
+    if method == "sfm":
+        kwargs.update(cfg["sfm"])
+        if "energy" in overrides:
+            overrides = {**overrides, "energy": {**cfg["sfm"]["energy"], **overrides["energy"]}}
+    kwargs.update(overrides)
+    return Forecaster(channels, obs, pred, frame=frame or cfg["frame"], method=method, **kwargs)
+
+
+def best_of(
+    forecaster: Forecaster | None,
+    windows: Tensor,
+    obs: int,
+    samples: int,
+    chunk: int,
+    seed: int,
+    guidance: float = 1.0,
+    progress: bool = False,
+    desc: str = "eval",
+) -> tuple[Tensor, Tensor]:
+    """Per-window minADE and minFDE ``(W,)`` over ``samples`` forecasts; ``None`` is constant velocity.
+
+    Sampling runs ``chunk`` windows at a time so that UNIV's 24334 windows x 20 samples fit; the
+    seed is set once, so the numbers depend on (seed, chunk), not on anything run before.
+    """
+    observed, future = windows[..., :obs], windows[..., obs:]
+    if forecaster is None:
+        cv = constant_velocity(observed, future.shape[-1])[:, None]
+        return min_ade(cv, future), min_fde(cv, future)
+    torch.manual_seed(seed)
+    ades, fdes = [], []
+    for i in tqdm(range(0, len(windows), chunk), desc=desc, disable=not progress, dynamic_ncols=True):
+        s = forecaster.predict(observed[i : i + chunk], samples, guidance=guidance)
+        ades.append(min_ade(s, future[i : i + chunk]))
+        fdes.append(min_fde(s, future[i : i + chunk]))
+    return torch.cat(ades), torch.cat(fdes)
+
+
+def run_method(
+    method: str,
+    train: Tensor,
+    val: Tensor,
+    test: Tensor,
+    obs: int,
+    args: argparse.Namespace,
+    cfg: dict,
+    label: str | None = None,
+    frame: str | None = None,
+    **overrides,
+) -> dict:
+    """Fit (unless constant velocity), pick guidance on ``val``, evaluate best-of-K on ``test``."""
+    label = label or method
+    progress = not args.no_progress
+    row: dict = {"method": label, "test_windows": len(test)}
+    if method == "constant velocity":
+        start = time.perf_counter()
+        a, f = best_of(None, test, obs, 1, args.eval_batch, args.seed)
+        row.update(train_s=0.0, eval_s=time.perf_counter() - start, guidance=None, samples=1)
+    else:
+        channels, length = train.shape[1], train.shape[2]
+        forecaster = build(method, channels, obs, length - obs, cfg, frame, **overrides)
+        start = time.perf_counter()
+        history = forecaster.fit(
+            train, cfg["steps"], cfg["batch_size"], cfg["lr"], args.seed, progress=progress
+        )
+        row["train_s"] = time.perf_counter() - start
+        row["first_loss"], row["final_loss"] = history[0]["loss"], history[-1]["loss"]
+        grid = list(dict.fromkeys(args.guidance))
+        if len(grid) > 1 and len(val):
+            score = {
+                g: float(
+                    best_of(forecaster, val, obs, args.samples, args.eval_batch, args.seed + 7, g)[0].mean()
+                )
+                for g in grid
+            }
+            guidance = min(grid, key=score.get)
+            row["val_min_ade"] = score
+        else:
+            guidance = grid[0]
+        start = time.perf_counter()
+        a, f = best_of(
+            forecaster, test, obs, args.samples, args.eval_batch, args.seed + 7, guidance, progress, label
+        )
+        row.update(eval_s=time.perf_counter() - start, guidance=guidance, samples=args.samples)
+    row.update(ade=float(a.mean()), fde=float(f.mean()))
+    row["fde_ade"] = fde_ade_ratio(row["fde"], row["ade"])
+    return row
+
+
+# --------------------------------------------------------------------------------------------- output
+def average(rows: list[dict], groups: list[str], key: str) -> dict[str, dict]:
+    """Mean ADE / FDE over ``groups`` (scenes, scenarios) per method, the way papers average scenes."""
+    out = {}
+    for method in dict.fromkeys(r["method"] for r in rows):
+        mine = [r for r in rows if r["method"] == method and r[key] in groups]
+        a = sum(r["ade"] for r in mine) / len(mine)
+        f = sum(r["fde"] for r in mine) / len(mine)
+        out[method] = {"ade": a, "fde": f, "fde_ade": fde_ade_ratio(f, a), "groups": len(mine)}
+    return out
+
+
+def scene_table(rows: list[dict], groups: list[str], key: str, avg: dict[str, dict]) -> str:
+    """``| method | <group> ADE/FDE ... | average | FDE/ADE |``, the layout of the published tables."""
+    head = ["method", *(f"{g} ADE/FDE" for g in groups), "average ADE/FDE", "FDE/ADE"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for method, m in avg.items():
+        cells = [method]
+        for g in groups:
+            (r,) = [r for r in rows if r["method"] == method and r[key] == g]
+            cells.append(f"{r['ade']:.3f}/{r['fde']:.3f}")
+        cells += [f"{m['ade']:.3f}/{m['fde']:.3f}", f"{m['fde_ade']:.2f}"]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def write_outputs(out: Path, result: dict, table: str, title: str) -> None:
+    """``results.json`` (everything) and ``results.md`` (the table), and print the table."""
+    out.mkdir(parents=True, exist_ok=True)
+    for r in result["results"]:
+        if not all(math.isfinite(r[k]) for k in ("ade", "fde")):
+            print(f"warning: non-finite error for {r}", file=sys.stderr)
+    (out / "results.json").write_text(json.dumps(result, indent=2) + "\n")
+    (out / "results.md").write_text(table + "\n")
+    print(f"\n{title}\n\n{table}", flush=True)
+
+
+def protocol(args: argparse.Namespace, cfg: dict, **extra) -> dict:
+    return {
+        "command": " ".join([Path(sys.argv[0]).name, *sys.argv[1:]]),
+        "smoke": args.smoke,
+        "samples": args.samples,
+        "best_of": "min over samples taken separately for ADE and FDE (LED / MoFlow)",
+        "guidance_grid": args.guidance,
+        "val_windows": args.val_windows,
+        "seed": args.seed,
+        "torch_threads": torch.get_num_threads(),
+        **cfg,
+        **extra,
+    }
+
+
+# --------------------------------------------------------------------------------------------- main
+def main(argv: list[str] | None = None) -> int:
+    from lerobot_sfm.data.eth_ucy import OBS, PRED, SCENES, eth_ucy_windows
+
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--root", type=Path, default=REPO.parent / "shared" / "data" / "eth_ucy")
+    p.add_argument("--scenes", nargs="+", default=list(SCENES), choices=SCENES)
+    p.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
+    p.add_argument("--social-gan", action="store_true", help="Social-GAN's windows (drop lone pedestrians)")
+    add_common_args(p)
+    args = p.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    cfg = settings(args)
+    limit = SMOKE_WINDOWS if args.smoke else None
+
+    rows = []
+    for scene in args.scenes:
+        train, _ = eth_ucy_windows(scene, "train", args.root, OBS, PRED, social_gan=args.social_gan)
+        val, _ = eth_ucy_windows(scene, "val", args.root, OBS, PRED, social_gan=args.social_gan)
+        test, _ = eth_ucy_windows(scene, "test", args.root, OBS, PRED, social_gan=args.social_gan)
+        test = subsample(test, limit)
+        val = subsample(val, limit or args.val_windows)
+        print(
+            f"[{scene}] train {len(train)}, val {len(val)} (for guidance), test {len(test)} windows",
+            flush=True,
+        )
+        for method in args.methods:
+            row = run_method(method, train, val, test, OBS, args, cfg, label=method)
+            row.update(scene=scene, train_windows=len(train))
+            rows.append(row)
+            print(f"[{scene}] {method}: minADE {row['ade']:.3f} m, minFDE {row['fde']:.3f} m", flush=True)
+
+    avg = average(rows, args.scenes, "scene")
+    table = scene_table(rows, args.scenes, "scene", avg)
+    windows = "Social-GAN (min_ped=1)" if args.social_gan else "LED / MoFlow (every contiguous window)"
+    result = {
+        "benchmark": "B2 ETH/UCY",
+        "protocol": protocol(
+            args, cfg, root=str(args.root), scenes=args.scenes, windows=windows, obs=OBS, pred=PRED
+        ),
+        "results": rows,
+        "average": avg,
+    }
+    title = f"ETH/UCY, best-of-{args.samples} minADE/minFDE (m), windows: {windows}"
+    write_outputs(args.out, result, table, title)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

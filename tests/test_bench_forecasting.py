@@ -1,0 +1,285 @@
+"""The dense flow-matching ablation, Forecaster(method="dense"), and smoke runs of B2, B3 and B6.
+
+The benchmark scripts are run end to end with ``--smoke`` (tiny models, 3 training steps, 4 windows
+per scene): what is checked is that every method gets a finite row in ``results.json`` and in the
+Markdown table, not the numbers themselves (those come from the full runs).
+"""
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from lerobot_sfm.dense import DenseFlowConfig, DenseFlowModel
+from lerobot_sfm.forecast import Forecaster
+
+REPO = Path(__file__).resolve().parents[1]
+C, L, OBS = 2, 20, 8
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    """One torch thread (the scripts default to one too): these tests share a small machine."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def tiny(cond_dim: int = C * OBS, **kw) -> DenseFlowModel:
+    return DenseFlowModel(DenseFlowConfig(C, L, cond_dim, dim=16, depth=1, heads=2, context_hidden=16, **kw))
+
+
+def curves(n: int, seed: int = 0) -> torch.Tensor:
+    """``(n, 2, 20)`` smooth arcs with random heading, speed and turn rate (physical windows)."""
+    g = torch.Generator().manual_seed(seed)
+    heading, speed, turn = (
+        torch.rand(n, 1, generator=g) * 6.28,
+        0.2 + torch.rand(n, 1, generator=g),
+        0.3 * (torch.rand(n, 1, generator=g) - 0.5),
+    )
+    angle = heading + turn * torch.arange(L)
+    steps = speed[..., None] * torch.stack([angle.cos(), angle.sin()], 1)
+    return steps.cumsum(-1)
+
+
+# --------------------------------------------------------------------------------------------- DenseFlowModel
+def test_dense_loss_is_finite_and_trains_every_part():
+    torch.manual_seed(0)
+    model = tiny()
+    x, cond = torch.randn(6, C, L), torch.randn(6, C * OBS)
+    valid = torch.ones(6, L, dtype=torch.bool)
+    valid[:, 0] = False
+    loss, parts = model.loss(x, valid, cond)
+    assert loss.shape == (6,) and torch.isfinite(loss).all()
+    assert set(parts) == {"flow", "endpoint"} and all(v.shape == (6,) for v in parts.values())
+    loss.mean().backward()
+    grads = {n: p.grad for n, p in model.named_parameters()}
+    assert all(g is None or torch.isfinite(g).all() for g in grads.values())
+    assert grads["velocity.head.weight"].abs().sum() > 0  # AdaLN-zero: the head learns first
+    # one optimiser step later the zero-initialised gates open and the blocks get gradient too
+    opt = torch.optim.SGD(model.parameters(), lr=0.1)
+    opt.step()
+    opt.zero_grad()
+    model.loss(x, valid, cond)[0].mean().backward()
+    assert model.velocity.step_in.weight.grad.abs().sum() > 0
+
+
+def test_dense_loss_ignores_invalid_steps():
+    torch.manual_seed(0)
+    model = tiny(cond_dim=0)
+    x = torch.randn(3, C, L)
+    valid = torch.ones(3, L, dtype=torch.bool)
+    valid[:, -5:] = False
+    y = x.clone()
+    y[..., -5:] = 100.0
+    torch.manual_seed(1)
+    a, _ = model.loss(x, valid)
+    torch.manual_seed(1)
+    b, _ = model.loss(y, valid)
+    assert torch.allclose(a, b)
+
+
+def test_dense_generate_shapes_and_valid_length():
+    torch.manual_seed(0)
+    model = tiny().eval()
+    cond = torch.randn(3, C * OBS)
+    out = model.generate(cond, 4, steps=2)
+    assert out.shape == (3, 4, C, L) and torch.isfinite(out).all()
+    assert tiny(cond_dim=0).generate(None, 5, batch_size=2, steps=1).shape == (2, 5, C, L)
+    short = model.generate(cond, 2, steps=2, valid_len=torch.full((6,), 12.0))
+    assert (short[..., 12:] == 0).all()
+    heun = model.generate(cond, 2, steps=2, sampler="heun", guidance=2.0)
+    assert heun.shape == (3, 2, C, L)
+
+
+def test_dense_known_prefix_is_kept_exactly():
+    torch.manual_seed(0)
+    model = tiny().eval()
+    b, s = 3, 5
+    known = torch.randn(b, C, L)
+    mask = (torch.arange(L) < OBS)[None, None].expand(b, 1, -1)
+    for sampler in ("euler", "heun"):
+        out = model.generate(
+            torch.randn(b, C * OBS), s, steps=3, sampler=sampler, known=known, known_mask=mask
+        )
+        assert torch.equal(out[..., :OBS], known[:, None, :, :OBS].expand(-1, s, -1, -1))
+        assert not torch.equal(out[..., OBS:], known[:, None, :, OBS:].expand(-1, s, -1, -1))
+
+
+def test_dense_bad_inputs_raise_value_errors():
+    model = tiny()
+    with pytest.raises(ValueError, match="coordinates"):
+        model.loss(torch.randn(2, 3, L))
+    with pytest.raises(ValueError, match="steps"):
+        model.loss(torch.randn(2, C, L - 1))
+    with pytest.raises(ValueError, match="rank"):
+        model.loss(torch.randn(C, L))
+    bad = torch.randn(2, C, L)
+    bad[1, 0, 3] = float("nan")
+    with pytest.raises(ValueError, match="NaN or inf"):
+        model.loss(bad)
+    with pytest.raises(ValueError, match="valid must be"):
+        model.loss(torch.randn(2, C, L), torch.ones(2, L - 1, dtype=torch.bool))
+    with pytest.raises(ValueError, match="context must be"):
+        model.loss(torch.randn(2, C, L), cond=torch.randn(2, 5))
+    with pytest.raises(ValueError, match="unconditional"):
+        tiny(cond_dim=0).loss(torch.randn(2, C, L), cond=torch.randn(2, 4))
+    cond = torch.randn(2, C * OBS)
+    with pytest.raises(ValueError, match="noise must be"):
+        model.generate(cond, 3, noise=torch.zeros(2, C, L))
+    with pytest.raises(ValueError, match="known must be"):
+        model.generate(
+            cond, 1, known=torch.zeros(2, C, L - 1), known_mask=torch.ones(2, 1, L, dtype=torch.bool)
+        )
+    with pytest.raises(ValueError, match="both or neither"):
+        model.generate(cond, 1, known=torch.zeros(2, C, L))
+    with pytest.raises(ValueError, match="sampler"):
+        DenseFlowConfig(C, L, sampler="rk4")
+    with pytest.raises(ValueError, match="divisible"):
+        DenseFlowConfig(C, L, dim=30, heads=4)
+
+
+def test_dense_same_seed_same_result():
+    outs = []
+    for _ in range(2):
+        torch.manual_seed(3)
+        model = tiny()
+        x, cond = torch.randn(4, C, L), torch.randn(4, C * OBS)
+        loss, _ = model.loss(x, cond=cond)
+        outs.append((loss, model.eval().generate(cond, 2, steps=2)))
+    assert torch.equal(outs[0][0], outs[1][0]) and torch.equal(outs[0][1], outs[1][1])
+
+
+# --------------------------------------------------------------------------------------------- Forecaster
+def dense_forecaster(**kw) -> Forecaster:
+    return Forecaster(C, OBS, L - OBS, method="dense", dim=32, depth=1, heads=2, context_hidden=32, **kw)
+
+
+def test_dense_forecaster_fit_lowers_the_loss_and_predicts():
+    windows = curves(64)
+    f = dense_forecaster(sample_steps=4)
+    history = f.fit(windows, steps=100, batch_size=32, seed=0, progress=False)
+    first = sum(h["loss"] for h in history[:10]) / 10
+    last = sum(h["loss"] for h in history[-10:]) / 10
+    assert last < 0.7 * first, (first, last)
+    observed = windows[:5, :, :OBS]
+    torch.manual_seed(0)
+    samples = f.predict(observed, 3)
+    assert samples.shape == (5, 3, C, L - OBS) and torch.isfinite(samples).all()
+    a = f.predict(observed, 2, deterministic=True)
+    b = f.predict(observed, 2, deterministic=True)
+    assert torch.equal(a, b) and torch.equal(a[:, 0], a[:, 1])  # zero noise: every sample is the same
+    assert f.predict(observed, 2, anchor_prefix=False).shape == (5, 2, C, L - OBS)
+
+
+@pytest.mark.parametrize("frame", ["displacement", "position"])
+def test_dense_forecaster_anchors_the_observed_prefix(frame, monkeypatch):
+    windows = curves(16, seed=1)
+    f = dense_forecaster(frame=frame, sample_steps=2)
+    f.fit(windows, steps=2, batch_size=8, progress=False)
+    seen = {}
+    generate = f.model.generate
+
+    def spy(*args, **kwargs):
+        seen.update(kwargs)
+        seen["out"] = generate(*args, **kwargs)
+        return seen["out"]
+
+    monkeypatch.setattr(f.model, "generate", spy)
+    observed = windows[:3, :, :OBS]
+    f.predict(observed, 2)
+    y, _, _ = f.encode(torch.cat([observed, observed[..., -1:].expand(-1, -1, L - OBS)], -1))
+    assert torch.equal(seen["out"][..., :OBS], y[:, None, :, :OBS].expand(-1, 2, -1, -1))
+    assert seen["known_mask"].shape == (3, 1, L) and seen["known_mask"][..., :OBS].all()
+
+
+def test_dense_forecaster_errors():
+    with pytest.raises(ValueError, match="unknown method"):
+        Forecaster(C, OBS, L - OBS, method="diffusion")
+    with pytest.raises(ValueError, match="no primitives"):
+        Forecaster(C, OBS, L - OBS, method="dense", num_atoms=16)
+    f = dense_forecaster()
+    with pytest.raises(ValueError, match="not fitted"):
+        f.predict(curves(2)[..., :OBS])
+    with pytest.raises(ValueError, match="primitive dictionary"):
+        f.reconstruct(curves(2))
+
+
+# --------------------------------------------------------------------------------------------- scripts
+def run_script(name: str, out: Path, *extra: str) -> tuple[dict, str]:
+    cmd = [
+        sys.executable,
+        str(REPO / "scripts" / name),
+        "--smoke",
+        "--no-progress",
+        "--out",
+        str(out),
+        *extra,
+    ]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120, cwd=REPO)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-3000:]
+    result = json.loads((out / "results.json").read_text())
+    md = (out / "results.md").read_text()
+    assert md.strip() in proc.stdout
+    assert result["protocol"]["smoke"] and result["protocol"]["samples"] == 20
+    for r in result["results"]:
+        assert all(math.isfinite(r[k]) and r[k] >= 0 for k in ("ade", "fde", "fde_ade")), r
+    for m in result["average"].values():
+        assert all(math.isfinite(m[k]) for k in ("ade", "fde", "fde_ade"))
+    return result, md
+
+
+METHODS = {"constant velocity", "sfm", "dense"}
+
+
+def test_bench_eth_ucy_smoke(shared_data, tmp_path):
+    result, md = run_script("bench_eth_ucy.py", tmp_path / "b2", "--root", str(shared_data / "eth_ucy"))
+    scenes = ["eth", "hotel", "univ", "zara1", "zara2"]
+    assert {(r["scene"], r["method"]) for r in result["results"]} == {(s, m) for s in scenes for m in METHODS}
+    assert all(r["test_windows"] == 4 for r in result["results"])
+    assert set(result["average"]) == METHODS
+    assert md.startswith("| method | eth ADE/FDE | hotel ADE/FDE |") and "average ADE/FDE | FDE/ADE |" in md
+    assert all(f"| {m} |" in md for m in METHODS)
+
+
+@pytest.fixture(scope="module")
+def euroc_work(tmp_path_factory) -> Path:
+    """One EuRoC conversion shared by the B3 and B6 smoke runs."""
+    return tmp_path_factory.mktemp("motraj3d")
+
+
+def test_bench_3d_smoke(shared_data, tmp_path, euroc_work):
+    csv = shared_data / "euroc" / "V102_groundtruth.csv"
+    result, md = run_script("bench_3d.py", tmp_path / "b3", "--work", str(euroc_work), "--csv", str(csv))
+    assert (euroc_work / "euroc_v102_f28_p1_s0" / "euroc_v102" / "test" / "euroc_v102.txt").is_file()
+    assert {r["method"] for r in result["results"]} == METHODS
+    assert all(r["scenario"] == "euroc_v102" for r in result["results"])
+    assert md.startswith("| method | euroc_v102 ADE/FDE | average ADE/FDE | FDE/ADE |")
+    assert all(f"| {m} |" in md for m in METHODS)
+
+
+def test_bench_ablations_smoke(shared_data, tmp_path, euroc_work):
+    csv = shared_data / "euroc" / "V102_groundtruth.csv"
+    result, md = run_script(
+        "bench_ablations.py", tmp_path / "b6", "--work", str(euroc_work), "--csv", str(csv)
+    )
+    labels = [r["method"] for r in result["results"]]
+    assert labels == list(result["average"])  # one scenario: one row per variant, in table order
+    assert labels[0].startswith("sfm default") and labels[1:4] == ["M = N", "M = 2N", "M = 3N"]
+    for want in (
+        "without length mask",
+        "without primitives",
+        "without geometry",
+        "detached flow target",
+        "frame",
+    ):
+        assert any(want in label for label in labels), want
+    atoms = [r["num_atoms"] for r in result["results"][1:4]]
+    assert atoms == [4, 8, 12]  # N = 4 smoke windows
+    assert md.startswith("| variant | M | ADE | FDE | FDE/ADE |")
+    assert all(f"| {label} |" in md for label in labels)

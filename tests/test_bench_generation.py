@@ -1,0 +1,154 @@
+"""B4 (LeRobot/RLDS windows) and B5 (unconditional generation) smoke runs, the JSD histogram, ``sfm plot``."""
+
+import importlib.util
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from lerobot_sfm import viz
+from lerobot_sfm.cli import main as sfm
+from lerobot_sfm.library import PrimitiveLibrary
+from lerobot_sfm.metrics import histogram_edges, jsd, occupancy_histogram
+from lerobot_sfm.primitives import PrimitiveDictionary
+
+REPO = Path(__file__).resolve().parents[1]
+PNG = b"\x89PNG\r\n\x1a\n"
+B4_METHODS = {"constant velocity", "sfm", "dense"}
+
+
+def script(name: str):
+    """A benchmark script as a module, to run its ``main`` in this process (no interpreter start)."""
+    spec = importlib.util.spec_from_file_location(name, REPO / "scripts" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def run_script(name: str, *args: str) -> subprocess.CompletedProcess:
+    env = dict(os.environ, HF_HUB_OFFLINE="1", OMP_NUM_THREADS="1")
+    cmd = [sys.executable, str(REPO / "scripts" / f"{name}.py"), *args]
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=180, cwd=REPO)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
+    return proc
+
+
+def finite(row: dict, keys) -> bool:
+    return all(isinstance(row[k], float) and math.isfinite(row[k]) for k in keys)
+
+
+def test_b4_smoke_so101_state(shared_data, tmp_path):
+    out = tmp_path / "b4"
+    root = shared_data / "lerobot_v3_so101"
+    proc = run_script(
+        "bench_lerobot_windows", "--root", str(root), "--out", str(out), "--smoke", "--save-forecasts"
+    )
+    result = json.loads((out / "results.json").read_text())
+    p = result["protocol"]
+    assert p["benchmark"] == "B4" and p["smoke"] and p["obs"] == 8 and p["pred"] == 12 and p["stride"] == 20
+    episodes = p["episodes"]
+    assert all(episodes[s] for s in ("train", "val", "test")), "4 episodes still give a test episode"
+    assert not set(episodes["train"]) & (set(episodes["val"]) | set(episodes["test"])), "split by episode"
+    assert p["windows"]["test"] > 0 and p["source"]["channels"] == list(range(6))
+    rows = {r["method"]: r for r in result["results"]}
+    assert set(rows) == B4_METHODS
+    for r in rows.values():
+        assert finite(r, ("ade", "fde", "fde_ade", "min_ade", "min_fde", "min_fde_ade")), r
+    cv = rows["constant velocity"]
+    assert cv["min_ade"] == cv["ade"], "a deterministic method's best-of-K is its one forecast"
+    md = (out / "results.md").read_text()
+    assert md.strip() in proc.stdout and all(f"| {m} |" in md for m in B4_METHODS)
+    assert (out / "forecasts.png").read_bytes()[:8] == PNG
+    saved = viz.load_saved(out / "forecasts.npz")
+    assert saved["kind"] == "forecasts" and saved["observed"].shape[1:] == (6, 8)
+    assert saved["predictions"]["sfm (20 samples)"].shape == (p["windows"]["test"], 20, 6, 12)
+    assert saved["info"]["names"][0] == "shoulder_pan.pos"
+
+
+def test_b4_rlds_bridge_runs_through_the_same_script(shared_data, tmp_path):
+    b4 = script("bench_lerobot_windows")
+    argv = ["--rlds", str(shared_data / "bridge_debug"), "--obs", "4", "--pred", "6", "--smoke"]
+    before = torch.get_num_threads()
+    try:  # main() sets the thread count: one thread, as on CI, then this process's count back
+        result = b4.main([*argv, "--out", str(tmp_path), "--methods", "constant velocity", "sfm"])
+        with pytest.raises(SystemExit, match="lower --obs/--pred"):  # 10-step episodes, 20-step windows
+            b4.main([*argv[:2], "--smoke", "--out", str(tmp_path / "no")])
+    finally:
+        torch.set_num_threads(before)
+    p = result["protocol"]
+    assert p["source"]["splits"] == ["train", "val"] and p["source"]["channels"] == [0, 1, 2]  # xyz
+    assert p["windows"] == {"train": 40, "val": 5, "test": 5}  # 50 episodes of 10 steps, one window each
+    assert all(finite(r, ("ade", "min_fde")) for r in result["results"])
+    assert "ADE (m)" in result["table"]
+
+
+def test_b5_smoke_lasa_jsd_at_three_fractions(tmp_path):
+    out = tmp_path / "b5"
+    proc = run_script("bench_unconditional", "--out", str(out), "--smoke", "--save-forecasts")
+    result = json.loads((out / "results.json").read_text())
+    p = result["protocol"]
+    assert p["benchmark"] == "B5" and p["fractions"] == [0.05, 0.1, 0.2] and p["trajectories"] == 21
+    rows = {r["method"]: r for r in result["results"]}
+    assert set(rows) == {"sfm", "dense", "real subsample"}
+    for r in rows.values():
+        assert set(r["jsd"]) == {"0.05", "0.1", "0.2"}
+        assert all(0.0 <= v <= math.log(2) + 1e-9 for v in r["jsd"].values()), r
+    assert result["table"].strip() in proc.stdout
+    assert (out / "generated.png").read_bytes()[:8] == PNG
+    saved = viz.load_saved(out / "generated.npz")
+    assert saved["kind"] == "generation" and len(saved["real"]) == 21
+    assert [len(saved["generated"][m]) for m in ("sfm", "dense")] == [4, 4]  # 20 % of 21
+    assert all(t.shape == (2, 100) for t in saved["generated"]["sfm"]), "cropped to drawn LASA lengths"
+
+
+def test_jsd_histogram_known_answers():
+    torch.manual_seed(0)
+    a = torch.rand(5, 2, 30)  # positions in [0, 1]
+    b = a + 10.0  # the same shapes far away: no cell in common
+    valid = torch.ones(5, 30, dtype=torch.bool)
+    edges = histogram_edges(a, valid, bins=8)
+    assert len(edges) == 3, "x, y and speed"
+    p = occupancy_histogram(a, valid, edges)
+    assert p.numel() == 8**3 and float(p.sum()) == pytest.approx(1.0)
+    assert jsd(p, occupancy_histogram(a.clone(), valid, edges)) == pytest.approx(0.0, abs=1e-12)
+    both = torch.cat([a, b])
+    edges = histogram_edges(both, torch.ones(10, 30, dtype=torch.bool), bins=8)
+    disjoint = jsd(occupancy_histogram(a, valid, edges), occupancy_histogram(b, valid, edges))
+    assert disjoint == pytest.approx(math.log(2)), "natural log: disjoint histograms give ln 2"
+    # the script's wrapper: identical sets of different lengths give 0, outside values still count
+    b5 = script("bench_unconditional")
+    real = [torch.randn(2, n) for n in (12, 20, 31)]
+    assert b5.histogram_jsd(real, [t.clone() for t in real], 16) == pytest.approx(0.0, abs=1e-12)
+    far = b5.histogram_jsd(real, [t + 100 for t in real], 16)
+    assert 0.0 < far <= math.log(2) + 1e-9
+
+
+def test_sfm_plot_library_checkpoint_and_forecasts(tmp_path, capsys):
+    d = PrimitiveDictionary(6, 2, 5)
+    with torch.no_grad():
+        d.atoms.normal_()
+    lib = PrimitiveLibrary.from_dictionary(d, frame="displacement", usage=torch.arange(6.0))
+    lib.save(tmp_path / "lib")
+    assert sfm(["plot", str(tmp_path / "lib"), "--out", str(tmp_path / "lib.png")]) == 0
+    assert (tmp_path / "lib.png").read_bytes()[:8] == PNG
+    # a policy checkpoint folder: the library lives in pretrained_model/primitive_library/
+    lib.save(tmp_path / "ckpt" / "pretrained_model" / "primitive_library")
+    for source in (tmp_path / "ckpt", tmp_path / "ckpt" / "pretrained_model"):
+        png = tmp_path / f"{source.name}.png"
+        assert sfm(["plot", str(source), "--out", str(png)]) == 0 and png.read_bytes()[:8] == PNG
+    # saved forecasts (2-D: paths) redrawn
+    obs, fut = torch.randn(3, 2, 8), torch.randn(3, 2, 12)
+    npz = viz.save_forecasts(
+        tmp_path / "f.npz", obs, fut, {"cv": fut.clone(), "sfm": torch.randn(3, 5, 2, 12)}
+    )
+    assert sfm(["plot", str(npz), "--out", str(tmp_path / "f.png")]) == 0
+    assert (tmp_path / "f.png").read_bytes()[:8] == PNG
+    # not a forecasts file: a clear error, no traceback
+    (tmp_path / "junk.npz").write_bytes(b"not a zip")
+    assert sfm(["plot", str(tmp_path / "junk.npz")]) == 2
+    assert "--save-forecasts" in capsys.readouterr().err
