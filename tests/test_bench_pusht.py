@@ -51,3 +51,22 @@ def test_bench_smoke_writes_table_and_json(tmp_path_factory, tmp_path):
     assert "[sfm] reusing the evaluation" in reused.stdout and "[act] reusing" in reused.stdout
     again_rows = {r["policy"]: r for r in json.loads((out / "results.json").read_text())["results"]}
     assert again_rows["sfm"]["avg_max_reward"] == rows["sfm"]["avg_max_reward"]
+
+    # B7 on the same checkpoints: latency, ODE steps (one closed-loop episode at 1 step), throughput
+    b7 = tmp_path / "b7"
+    speed = [sys.executable, str(REPO / "scripts" / "bench_speed.py"), "--smoke", "--b1", str(out)]
+    speed += ["--out", str(b7), "--dataset-root", str(dataset), "--repo-id", REPO_ID]
+    speed += ["--eval-episodes", "1", "--eval-steps", "1"]
+    proc = subprocess.run(speed, env=hf_env(tmp_path), capture_output=True, text=True, timeout=300, cwd=REPO)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
+    b7_result = json.loads((b7 / "results.json").read_text())
+    assert [r["policy"] for r in b7_result["latency"]] == ["sfm", "act"]
+    assert [r["steps"] for r in b7_result["ode_steps"]] == [1, 2, 4, 10]
+    assert b7_result["ode_steps"][-1]["l2_to_10_steps"] == 0.0, (
+        "10 steps from the same noise is the reference"
+    )
+    assert all(r["velocity_forward_ms"] > 0 and r["l2_to_recorded"] >= 0 for r in b7_result["ode_steps"])
+    assert set(b7_result["closed_loop"]) == {"1"} and 0 <= b7_result["closed_loop"]["1"]["pc_success"] <= 100
+    assert [r["policy"] for r in b7_result["training"]] == ["sfm", "act"]
+    assert all(r["samples_per_s"] > 0 and r["data_s_per_batch"] > 0 for r in b7_result["training"])
+    assert "| steps | predict_action_chunk ms" in (b7 / "results.md").read_text()

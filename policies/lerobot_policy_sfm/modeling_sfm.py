@@ -37,6 +37,11 @@ from .configuration_sfm import SFMConfig
 _LOADING_PRETRAINED: ContextVar[bool] = ContextVar("sfm_loading_pretrained", default=False)
 
 
+def _default_frame_scale(state_dict: dict, prefix: str, *args) -> None:
+    """Checkpoints saved before ``frame_scale`` existed were trained unscaled: load them with 1."""
+    state_dict.setdefault(f"{prefix}frame_scale", torch.tensor(1.0))
+
+
 class SFMPolicy(PreTrainedPolicy):
     """Action chunks composed from a learned dictionary of motion primitives."""
 
@@ -92,6 +97,7 @@ class SFMPolicy(PreTrainedPolicy):
         # Normalized action units per model unit: the RMS of the first training batch in the model's
         # frame, so that the energy weights and the matching scale see O(1) values whatever the frame.
         self.register_buffer("frame_scale", torch.tensor(1.0))
+        self._register_load_state_dict_pre_hook(_default_frame_scale)
         if config.init_library is not None and not _LOADING_PRETRAINED.get():
             self._init_from_library(config.init_library)
         self.last_events: list[list[Event]] | None = None
