@@ -102,3 +102,14 @@ def test_push_without_network_says_so_and_keeps_local_files(tmp_path, monkeypatc
     with pytest.raises(ConnectionError, match="could not push the primitive library"):
         lib.push_to_hub("someone/lib")
     assert (path / "library.safetensors").exists()
+
+
+def test_saved_files_are_readable_by_others_as_plain_files_are(tmp_path):
+    import os
+    import stat
+
+    out = PrimitiveLibrary(atoms=torch.randn(3, 2, 4), width_logits=torch.zeros(3)).save(tmp_path / "lib")
+    umask = os.umask(0)
+    os.umask(umask)
+    for f in out.iterdir():
+        assert stat.S_IMODE(f.stat().st_mode) == 0o666 & ~umask, f"{f.name} kept mkstemp's private mode"
