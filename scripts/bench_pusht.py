@@ -126,10 +126,15 @@ def check_requirements(policies: list[str]) -> None:
         )
 
 
+THREADS: int | None = None  # --threads: torch/OpenMP threads of every lerobot-train and lerobot-eval
+
+
 def hf_env() -> dict[str, str]:
     env = dict(os.environ)
     env.setdefault("HF_HUB_OFFLINE", "1")
     env.setdefault("WANDB_MODE", "disabled")
+    if THREADS is not None:  # torch sizes its intra-op pool from these at start-up
+        env["OMP_NUM_THREADS"] = env["MKL_NUM_THREADS"] = str(THREADS)
     return env
 
 
@@ -369,7 +374,16 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument(
         "--overwrite", action="store_true", help="delete and redo existing training runs under --out"
     )
+    parser.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        help="torch threads of each training and evaluation (default: torch's own, all cores); "
+        "1 lets two policies train side by side on a 2-core machine without slowing each other",
+    )
     args = parser.parse_args(argv)
+    global THREADS
+    THREADS = args.threads
     if args.smoke:
         args.steps = args.steps or 2
         args.episodes = args.episodes or 1
@@ -416,6 +430,7 @@ def main(argv: list[str] | None = None) -> dict:
             "inputs": "first 64 dataset frames",
         },
         "train_time": "wall clock of lerobot-train, process start included",
+        "threads": args.threads or "torch default",
     }
     result = {"protocol": protocol, "results": rows, "table": md}
     (args.out / "results.json").write_text(json.dumps(result, indent=2))
