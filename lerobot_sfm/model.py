@@ -57,6 +57,8 @@ class SFMModelConfig:
         sampler: ``"euler"`` or ``"heun"``.
         detach_target: stop the flow target's gradient into the dictionary side (ablation).
         null_weight: weight of "no owner" in the gate's soft backward.
+        residual: add a small learned correction to the synthesis (METHOD's precision lever; off
+            by default, so that every generated step is an atom's column verbatim).
         energy: weights of the legality energy.
     """
 
@@ -83,6 +85,7 @@ class SFMModelConfig:
     sampler: str = "euler"
     detach_target: bool = False
     null_weight: float = 0.25
+    residual: bool = False
     energy: EnergyWeights = field(default_factory=EnergyWeights)
 
     def __post_init__(self) -> None:
@@ -121,6 +124,36 @@ def check_finite(name: str, value: Tensor) -> None:
         raise ValueError(f"{name} holds NaN or inf (first at index {bad}); clean or drop those samples")
 
 
+class ResidualCorrection(nn.Module):
+    """A small correction ``r(D(R), h)`` on top of the synthesis, ``(B, C, L)``.
+
+    A finite dictionary quantises what it draws; a closed-loop policy can need finer control. This
+    temporal conv net sees the composed trajectory and the context and is trained to predict what
+    the composition misses, ``x - D(R_dec)`` (both detached, so it never bends the atoms or the
+    placements). Its last layer starts at zero: an untrained correction is no correction.
+    """
+
+    def __init__(self, channels: int, context_dim: int, hidden: int = 64) -> None:
+        super().__init__()
+        self.context = nn.Linear(context_dim, hidden) if context_dim else None
+        self.inp = nn.Conv1d(channels, hidden, 5, padding=2)
+        self.blocks = nn.ModuleList(
+            nn.Conv1d(hidden, hidden, 5, padding=2 * d, dilation=d) for d in (1, 2, 4)
+        )
+        self.out = nn.Conv1d(hidden, channels, 1)
+        nn.init.zeros_(self.out.weight)
+        nn.init.zeros_(self.out.bias)
+
+    def forward(self, composed: Tensor, h: Tensor | None) -> Tensor:
+        z = self.inp(composed)
+        if self.context is not None and h is not None:
+            z = z + self.context(h)[:, :, None]
+        z = nn.functional.gelu(z)
+        for block in self.blocks:
+            z = z + nn.functional.gelu(block(z))
+        return self.out(z)
+
+
 class SFMModel(nn.Module):
     """Sparse compositional flow matching over a learned primitive dictionary."""
 
@@ -148,6 +181,11 @@ class SFMModel(nn.Module):
         )
         self.velocity = VelocityNet(
             c.length, c.channels, c.max_atom_len, c.dim, c.depth, c.heads, cond_dim=c.dim if c.cond_dim else 0
+        )
+        self.residual = (
+            ResidualCorrection(c.channels, c.dim if c.cond_dim else 0, c.encoder_hidden)
+            if c.residual
+            else None
         )
 
     # ----------------------------------------------------------------------------- input checks
@@ -228,6 +266,14 @@ class SFMModel(nn.Module):
         g = gate(events, d.integer_widths(), d.length_masks(), self.config.null_weight)
         return synthesize(g, d.effective_atoms()), g
 
+    def decode(self, events: Tensor, cond: Tensor | None = None) -> Tensor:
+        """Trajectories ``(B, C, L)`` of binary placements: the synthesis ``D(R)``, plus the residual
+        correction when the model has one (``cond`` ``(B, cond_dim)`` is its context)."""
+        x, _ = self.compose(events)
+        if self.residual is None:
+            return x
+        return x + self.residual(x, self.encode_context(cond))
+
     def energy(self, x: Tensor, valid: Tensor, events: Tensor) -> tuple[Tensor, dict[str, Tensor], Tensor]:
         """``Psi`` per trajectory, its terms and the synthesis, for binary events ``(B, M, L)``."""
         d = self.dictionary
@@ -281,7 +327,7 @@ class SFMModel(nn.Module):
         valid = torch.ones(b, c.length, dtype=torch.bool, device=x.device) if valid is None else valid.bool()
         onsets = self.onset_mask(valid)
         r_dec = self.infer_placement(x, valid, index)
-        psi_dec, terms, _ = self.energy(x, valid, r_dec)
+        psi_dec, terms, x_dec = self.energy(x, valid, r_dec)
 
         target = r_dec.detach() if c.detach_target else r_dec
         z0 = c.sigma * torch.randn_like(target)
@@ -298,6 +344,11 @@ class SFMModel(nn.Module):
         psi_flow, _, _ = self.energy(x, valid, r_flow)
         loss = psi_dec + fm + c.beta * psi_flow
         parts = {f"psi_{k}": v for k, v in terms.items()}
+        if self.residual is not None:
+            composed = x_dec.detach()
+            miss = self.residual(composed, h) - (x - composed)
+            parts["residual"] = (miss**2).sum(1).mul(valid).sum(-1) / valid.sum(-1).clamp(min=1)
+            loss = loss + parts["residual"]
         parts.update(psi_dec=psi_dec, flow=fm, psi_flow=psi_flow, events=r_dec.detach().sum((1, 2)))
         return loss, parts
 
@@ -363,7 +414,7 @@ class SFMModel(nn.Module):
     def generate(self, cond: Tensor | None = None, num_samples: int = 1, **kwargs) -> Tensor:
         """Sampled trajectories ``(B, num_samples, C, L)`` in the model's frame."""
         events = self.sample_placement(cond, num_samples, **kwargs)
-        x, _ = self.compose(events)
+        x = self.decode(events, None if cond is None else cond.repeat_interleave(num_samples, dim=0))
         return x.reshape(-1, num_samples, *x.shape[1:])
 
     @torch.no_grad()

@@ -173,3 +173,30 @@ def test_same_seed_same_loss_and_samples():
         loss, _ = model.loss(x, cond=cond)
         out.append((loss.detach(), model.eval().generate(cond, 2)))
     assert torch.equal(out[0][0], out[1][0]) and torch.equal(out[0][1], out[1][1])
+
+
+def test_residual_correction_learns_what_the_composition_misses_and_leaves_the_atoms_alone():
+    torch.manual_seed(0)
+    model = small_model(residual=True)
+    x, cond = batch()
+    model.dictionary.init_from_segments(x)
+    events = model.infer_placement(x, sample=False)
+    composed, _ = model.compose(events)
+    torch.testing.assert_close(model.decode(events, cond), composed)  # zero-initialised: no correction
+    loss, parts = model.loss(x, cond=cond)
+    assert parts["residual"].shape == (6,) and float(parts["residual"].mean()) > 0
+    model.zero_grad()
+    parts["residual"].mean().backward()
+    assert model.dictionary.atoms.grad is None or float(model.dictionary.atoms.grad.abs().sum()) == 0, (
+        "the correction's loss must not bend the atoms (its target is detached)"
+    )
+    assert float(model.residual.out.weight.grad.abs().sum()) > 0
+    # fitted on the dictionary's explanation of x, it closes most of the gap
+    opt = torch.optim.Adam(model.residual.parameters(), lr=3e-3)
+    first = float(parts["residual"].mean())
+    for _ in range(150):
+        opt.zero_grad()
+        model.loss(x, cond=cond)[1]["residual"].mean().backward()
+        opt.step()
+    assert float(model.loss(x, cond=cond)[1]["residual"].mean()) < 0.5 * first
+    assert model.generate(cond, num_samples=2).shape == (6, 2, 2, 16)

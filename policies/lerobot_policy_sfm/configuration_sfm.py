@@ -48,6 +48,9 @@ class SFMConfig(PreTrainedConfig):
         guidance: guidance scale at sampling, 1 = none. Default 1.0.
         sample_steps: ODE steps at sampling. Default 10.
         sampler: ``"euler"`` or ``"heun"``. Default ``"euler"``.
+        residual: add a small learned correction (context-conditioned conv net) to the composed
+            chunk, for precision finer than the atoms; the events stay readable in ``last_events``.
+            Default False (the chunk is the atoms' columns verbatim).
         init_atoms_from_data: seed the atoms from segments of the first training batch. Default True.
         init_library: a primitive library (directory or Hub repo id, as ``PrimitiveLibrary.save`` /
             ``push_to_hub`` write it) whose atoms start the dictionary instead of data seeding; its
@@ -97,6 +100,7 @@ class SFMConfig(PreTrainedConfig):
     guidance: float = 1.0
     sample_steps: int = 10
     sampler: str = "euler"
+    residual: bool = False
     init_atoms_from_data: bool = True
     init_library: str | None = None
     dataset_repo_id: str | None = None

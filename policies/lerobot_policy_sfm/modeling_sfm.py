@@ -88,6 +88,7 @@ class SFMPolicy(PreTrainedPolicy):
                 guidance=config.guidance,
                 sample_steps=config.sample_steps,
                 sampler=config.sampler,
+                residual=config.residual,
                 energy=config.energy_weights,
             )
         )
@@ -176,7 +177,7 @@ class SFMPolicy(PreTrainedPolicy):
             }
         cond = self._context(batch)
         events = self.model.sample_placement(cond, 1, noise=noise)
-        x, _ = self.model.compose(events)
+        x = self.model.decode(events, cond)
         self.last_events = self.model.decompose(events)
         return self._from_model_frame(x, batch)
 
