@@ -15,7 +15,7 @@ from dataclasses import asdict, dataclass, field
 import torch
 from torch import Tensor, nn
 
-from .energy import EnergyWeights, legality_energy
+from .energy import EnergyWeights, legality_energy, reconstruction
 from .flow import VelocityNet, endpoint, guided, integrate, interpolate
 from .placement import (
     Event,
@@ -346,8 +346,7 @@ class SFMModel(nn.Module):
         parts = {f"psi_{k}": v for k, v in terms.items()}
         if self.residual is not None:
             composed = x_dec.detach()
-            miss = self.residual(composed, h) - (x - composed)
-            parts["residual"] = (miss**2).sum(1).mul(valid).sum(-1) / valid.sum(-1).clamp(min=1)
+            parts["residual"] = reconstruction(x, composed + self.residual(composed, h), valid)
             loss = loss + parts["residual"]
         parts.update(psi_dec=psi_dec, flow=fm, psi_flow=psi_flow, events=r_dec.detach().sum((1, 2)))
         return loss, parts

@@ -110,8 +110,7 @@ def ode_steps(ckpt: Path, args) -> list[dict]:
     reference = chunks(10)
     rows = []
     for steps in STEP_COUNTS:
-        pred = chunks(steps)
-        model.config.sample_steps = steps
+        pred = chunks(steps)  # leaves sample_steps at ``steps`` for the timing below
         policy.reset()
         chunk_ms = timed(lambda: policy.predict_action_chunk(batches[0], noise=noise[:1]), args.latency_calls)
         rows.append(
@@ -147,14 +146,12 @@ def closed_loop(ckpt: Path, steps: int, args) -> dict:
     return {"pc_success": float(overall["pc_success"]), "avg_max_reward": float(overall["avg_max_reward"])}
 
 
-def training_batches(policy_name: str, ckpt: Path, args) -> tuple[list[dict], float]:
-    """``--train-batches`` real preprocessed training batches for a policy, and seconds per batch
-    that LeRobot's dataset took to produce them."""
+def training_batches(cfg, pre, meta, args) -> tuple[list[dict], float]:
+    """``--train-batches`` real preprocessed training batches for a policy's config, and seconds per
+    batch that LeRobot's dataset took to produce them."""
     from lerobot.datasets.factory import resolve_delta_timestamps
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    _, pre, cfg = load(ckpt)
-    meta = LeRobotDatasetMetadata(args.repo_id, root=args.dataset_root)
     ds = LeRobotDataset(
         args.repo_id, root=args.dataset_root, delta_timestamps=resolve_delta_timestamps(cfg, meta)
     )
@@ -175,9 +172,9 @@ def training_throughput(policy_name: str, ckpt: Path, args) -> dict:
     from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
     from lerobot.policies.factory import make_policy
 
-    batches, data_s = training_batches(policy_name, ckpt, args)
-    _, _, cfg = load(ckpt)
+    _, pre, cfg = load(ckpt)
     meta = LeRobotDatasetMetadata(args.repo_id, root=args.dataset_root)
+    batches, data_s = training_batches(cfg, pre, meta, args)
     torch.manual_seed(0)
     policy = make_policy(cfg, ds_meta=meta)
     policy.train()
