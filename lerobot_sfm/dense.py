@@ -21,7 +21,7 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import Tensor, nn
 
-from .flow import AdaLNBlock, guided, integrate, interpolate, sinusoidal
+from .flow import AdaLNBlock, ConditionedTransformer, guided, integrate, interpolate, sinusoidal
 from .model import check_finite
 
 
@@ -75,7 +75,7 @@ class DenseFlowConfig:
         return asdict(self)
 
 
-class DenseVelocityNet(nn.Module):
+class DenseVelocityNet(ConditionedTransformer):
     """``v_theta(Z_t, t, h)``: ``(B, C, L)`` noisy coordinates to ``(B, C, L)`` velocities.
 
     Mirrors :class:`lerobot_sfm.flow.VelocityNet` with time steps for tokens: the per-atom duration
@@ -106,18 +106,6 @@ class DenseVelocityNet(nn.Module):
             nn.init.zeros_(layer.weight)
             nn.init.zeros_(layer.bias)
 
-    def condition(self, t: Tensor, context: Tensor | None, drop: Tensor | None, valid_len: Tensor) -> Tensor:
-        """``(B, dim)`` AdaLN condition from time, context (or null where ``drop``), timeline length."""
-        c = self.time(sinusoidal(t * 1000, self.dim)) + self.timeline(
-            sinusoidal(valid_len, self.dim, 2 * self.length)
-        )
-        if context is None or self.context is None:
-            return c + self.null_context
-        h = self.context(context)
-        if drop is not None:
-            h = torch.where(drop[:, None], self.null_context.expand_as(h), h)
-        return c + h
-
     def forward(
         self,
         z_t: Tensor,
@@ -129,16 +117,9 @@ class DenseVelocityNet(nn.Module):
         b = z_t.shape[0]
         if valid_len is None:
             valid_len = torch.full((b,), float(self.length), device=z_t.device)
-        cond = self.condition(t, context, drop, valid_len)
-        tokens = (
-            self.step_in(z_t.transpose(1, 2))
-            + self.position(self.positions)[None]
-            + self.time(sinusoidal(t * 1000, self.dim))[:, None]
-        )
-        for block in self.blocks:
-            tokens = block(tokens, cond)
-        shift, scale = self.modulation_out(cond)[:, None].chunk(2, dim=-1)
-        return self.head(self.norm_out(tokens) * (1 + scale) + shift).transpose(1, 2)
+        tokens = self.step_in(z_t.transpose(1, 2)) + self.position(self.positions)[None]
+        time = self.time(sinusoidal(t * 1000, self.dim))
+        return self.transform(tokens, time, context, drop, valid_len).transpose(1, 2)
 
 
 def timeline_length(valid: Tensor) -> Tensor:

@@ -63,7 +63,48 @@ class AdaLNBlock(nn.Module):
         return tokens + gate2 * self.mlp(h)
 
 
-class VelocityNet(nn.Module):
+class ConditionedTransformer(nn.Module):
+    """What the velocity networks share: time and context conditioning, AdaLN blocks, output head.
+
+    Holds no parameters itself; a subclass registers ``time``, ``timeline``, ``context``,
+    ``null_context``, ``blocks``, ``norm_out``, ``modulation_out`` and ``head`` in its own order (the
+    order fixes the initial weights that a seed gives), and supplies the tokens.
+    """
+
+    length: int
+    dim: int
+
+    def condition(
+        self, time: Tensor, context: Tensor | None, drop: Tensor | None, valid_len: Tensor
+    ) -> Tensor:
+        """``(B, dim)`` AdaLN condition from the time embedding, context (or null where ``drop``) and
+        timeline length."""
+        c = time + self.timeline(sinusoidal(valid_len, self.dim, 2 * self.length))
+        if context is None or self.context is None:
+            return c + self.null_context
+        h = self.context(context)
+        if drop is not None:
+            h = torch.where(drop[:, None], self.null_context.expand_as(h), h)
+        return c + h
+
+    def transform(
+        self,
+        tokens: Tensor,
+        time: Tensor,
+        context: Tensor | None,
+        drop: Tensor | None,
+        valid_len: Tensor,
+    ) -> Tensor:
+        """``(B, N, dim)`` tokens (time embedding not yet added) through the blocks to the head."""
+        cond = self.condition(time, context, drop, valid_len)
+        tokens = tokens + time[:, None]
+        for block in self.blocks:
+            tokens = block(tokens, cond)
+        shift, scale = self.modulation_out(cond)[:, None].chunk(2, dim=-1)
+        return self.head(self.norm_out(tokens) * (1 + scale) + shift)
+
+
+class VelocityNet(ConditionedTransformer):
     """``v_theta(Z_t, t, h)``: ``(B, M, L)`` placements to ``(B, M, L)`` velocities.
 
     Args:
@@ -100,18 +141,6 @@ class VelocityNet(nn.Module):
             nn.init.zeros_(layer.weight)
             nn.init.zeros_(layer.bias)
 
-    def condition(self, t: Tensor, context: Tensor | None, drop: Tensor | None, valid_len: Tensor) -> Tensor:
-        """``(B, dim)`` AdaLN condition from time, context (or null where ``drop``), timeline length."""
-        c = self.time(sinusoidal(t * 1000, self.dim)) + self.timeline(
-            sinusoidal(valid_len, self.dim, 2 * self.length)
-        )
-        if context is None or self.context is None:
-            return c + self.null_context
-        h = self.context(context)
-        if drop is not None:
-            h = torch.where(drop[:, None], self.null_context.expand_as(h), h)
-        return c + h
-
     def forward(
         self,
         z_t: Tensor,
@@ -125,15 +154,11 @@ class VelocityNet(nn.Module):
         b = z_t.shape[0]
         if valid_len is None:
             valid_len = torch.full((b,), float(self.length), device=z_t.device)
-        cond = self.condition(t, context, drop, valid_len)
         atom_tokens = self.duration(sinusoidal(widths, self.dim, 4 * self.length)) + self.shape(
             effective_atoms.flatten(1)
         )
-        tokens = self.row_in(z_t) + atom_tokens[None] + self.time(sinusoidal(t * 1000, self.dim))[:, None]
-        for block in self.blocks:
-            tokens = block(tokens, cond)
-        shift, scale = self.modulation_out(cond)[:, None].chunk(2, dim=-1)
-        return self.head(self.norm_out(tokens) * (1 + scale) + shift)
+        time = self.time(sinusoidal(t * 1000, self.dim))  # once: in the tokens and in the condition
+        return self.transform(self.row_in(z_t) + atom_tokens[None], time, context, drop, valid_len)
 
 
 VelocityFn = Callable[[Tensor, Tensor], Tensor]
@@ -143,7 +168,12 @@ def guided(velocity: Callable[[Tensor, Tensor, bool], Tensor], scale: float) -> 
     """Classifier-free guidance ``v_null + s (v_cond - v_null)``; ``s = 1`` is one conditional pass."""
     if scale == 1.0:
         return lambda z, t: velocity(z, t, False)
-    return lambda z, t: velocity(z, t, True) + scale * (velocity(z, t, False) - velocity(z, t, True))
+
+    def combined(z: Tensor, t: Tensor) -> Tensor:
+        null = velocity(z, t, True)  # once: two network calls a step, not three
+        return null + scale * (velocity(z, t, False) - null)
+
+    return combined
 
 
 def integrate(

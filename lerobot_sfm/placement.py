@@ -108,6 +108,8 @@ def gate(events: Tensor, widths: Tensor, soft_masks: Tensor, null_weight: float 
     hard = torch.zeros_like(flat, dtype=events.dtype).scatter_(1, winner, 1.0)
     hard = hard * flat.any(dim=1, keepdim=True).to(events.dtype)
     hard = hard.reshape(b, max_len, m, length).permute(0, 2, 1, 3)
+    if not (torch.is_grad_enabled() and (events.requires_grad or soft_masks.requires_grad)):
+        return hard  # the surrogate below only carries gradients: its forward value is exactly 0
 
     weight = events[:, :, idx] * ok.to(events.dtype) * soft_masks[None, :, :, None]
     soft = weight / (null_weight + weight.sum(dim=(1, 2), keepdim=True))

@@ -100,7 +100,8 @@ def ode_steps(ckpt: Path, args) -> list[dict]:
     h = model.encode_context(policy._context(batches[0]))
     z, t = noise[:1], torch.zeros(1)
     valid_len = torch.full((1,), float(length))
-    forward_ms = timed(lambda: model.velocity_field(z, t, h, None, valid_len), args.latency_calls)
+    with torch.no_grad():  # as in sampling: no autograd graph in either number of the ratio
+        forward_ms = timed(lambda: model.velocity_field(z, t, h, None, valid_len), args.latency_calls)
 
     def chunks(steps: int) -> torch.Tensor:
         model.config.sample_steps = steps

@@ -56,6 +56,18 @@ def test_gate_is_one_hot_forward_and_differentiable_backward():
     assert d.atoms.grad.abs().sum() > 0 and d.width_logits.grad.abs().sum() > 0
 
 
+def test_gate_without_gradients_is_the_forward_value_of_the_gate_with_them():
+    d = PrimitiveDictionary(5, 2, 4)
+    logits = torch.randn(3, 5, 12, requires_grad=True)
+    q = torch.sigmoid(logits)
+    events = (q > 0.5).float() + q - q.detach()
+    with_grad = gate(events, d.integer_widths(), d.length_masks())
+    assert with_grad.requires_grad
+    with torch.no_grad():  # the inference path skips the straight-through surrogate
+        without = gate(events, d.integer_widths(), d.length_masks())
+    assert not without.requires_grad and torch.equal(without, with_grad.detach())
+
+
 def test_time_layout_to_band_layout():
     timeline = torch.randn(2, 3, 4, 9)  # (B, M, K, L): [s, t]
     band = time_to_band(timeline)  # (B, M, L, K): [k, s] = timeline[s, k + s]

@@ -82,6 +82,24 @@ def test_sampling_gives_binary_placements_and_real_compositions(sampler):
     assert samples.shape == (3, 4, 2, 16)
 
 
+def test_guidance_costs_two_network_calls_a_step_and_follows_its_formula():
+    from lerobot_sfm.flow import guided
+
+    calls = []
+
+    def velocity(z, t, use_null):
+        calls.append(use_null)
+        return torch.full_like(z, 1.0 if use_null else 3.0)
+
+    z = torch.zeros(2, 4)
+    v = guided(velocity, 2.0)(z, torch.zeros(2))
+    assert sorted(calls) == [False, True]  # one null and one conditional pass, not three
+    assert torch.equal(v, torch.full_like(z, 1.0 + 2.0 * (3.0 - 1.0)))
+    calls.clear()
+    guided(velocity, 1.0)(z, torch.zeros(2))
+    assert calls == [False]
+
+
 def test_fixed_noise_gives_identical_samples():
     model = small_model().eval()
     _, cond = batch(2)

@@ -101,8 +101,21 @@ class SFMPolicy(PreTrainedPolicy):
         self._register_load_state_dict_pre_hook(_default_frame_scale)
         if config.init_library is not None and not _LOADING_PRETRAINED.get():
             self._init_from_library(config.init_library)
-        self.last_events: list[list[Event]] | None = None
+        self._last_placement: Tensor | None = None
+        self._last_events: list[list[Event]] | None = None
         self.reset()
+
+    @property
+    def last_events(self) -> list[list[Event]] | None:
+        """The events (atom, onset, length, owned steps) behind the last predicted chunk, per batch row.
+
+        Decomposed on first read, not in the control loop: reading them out is Python work that a
+        policy running at control rate should not pay for on every chunk. (Read with the dictionary
+        as it is then: the same atoms unless the policy was trained in between.)
+        """
+        if self._last_events is None and self._last_placement is not None:
+            self._last_events = self.model.decompose(self._last_placement)
+        return self._last_events
 
     # ------------------------------------------------------------------------------ LeRobot API
     def get_optim_params(self):
@@ -178,7 +191,7 @@ class SFMPolicy(PreTrainedPolicy):
         cond = self._context(batch)
         events = self.model.sample_placement(cond, 1, noise=noise)
         x = self.model.decode(events, cond)
-        self.last_events = self.model.decompose(events)
+        self._last_placement, self._last_events = events, None
         return self._from_model_frame(x, batch)
 
     @torch.no_grad()
