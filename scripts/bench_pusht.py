@@ -177,15 +177,15 @@ def ensure_dataset(root: Path, repo_id: str, episodes: int | None) -> Path:
     return root
 
 
-def train(policy: str, args, out: Path) -> tuple[Path, float]:
-    """``lerobot-train`` one policy; returns (pretrained_model dir, wall seconds)."""
+def train(policy: str, args, out: Path) -> tuple[Path, dict]:
+    """``lerobot-train`` one policy; returns (pretrained_model dir, its record: wall seconds, threads)."""
     train_dir = out / policy / "train"
     record = out / policy / "train_time.json"
     ckpt = train_dir / "checkpoints" / "last" / "pretrained_model"
     if args.reuse and ckpt.is_dir() and record.is_file():
-        seconds = json.loads(record.read_text())["train_time_s"]
-        print(f"[{policy}] reusing {ckpt} (trained in {seconds:.0f} s)", flush=True)
-        return ckpt, seconds
+        done = json.loads(record.read_text())
+        print(f"[{policy}] reusing {ckpt} (trained in {done['train_time_s']:.0f} s)", flush=True)
+        return ckpt, {"train_time_s": done["train_time_s"], "train_threads": done.get("threads", "unknown")}
     if train_dir.exists():
         if not args.overwrite:
             raise SystemExit(
@@ -218,9 +218,11 @@ def train(policy: str, args, out: Path) -> tuple[Path, float]:
         raise RuntimeError(
             f"[{policy}] lerobot-train finished but {ckpt} is missing; see {out / policy / 'train.log'}"
         )
-    record.write_text(json.dumps({"train_time_s": seconds, "steps": args.steps}))
+    # the thread count goes with the time: a run reused from another day may have used other threads
+    threads = THREADS or "all cores"
+    record.write_text(json.dumps({"train_time_s": seconds, "steps": args.steps, "threads": threads}))
     print(f"[{policy}] trained in {seconds:.0f} s", flush=True)
-    return ckpt, seconds
+    return ckpt, {"train_time_s": seconds, "train_threads": threads}
 
 
 def evaluate(policy: str, ckpt: Path, args, out: Path) -> dict:
@@ -322,15 +324,18 @@ def duration(seconds: float) -> str:
 def table(rows: list[dict]) -> str:
     base = next((r for r in rows if r["policy"] == "diffusion"), None)
     lines = [
-        "| policy | avg_max_reward | pc_success | train time | predict_action_chunk ms | select_action ms | ratio to diffusion |",
+        "| policy | avg_max_reward | pc_success | train time (threads) | predict_action_chunk ms "
+        "| select_action ms | ratio to diffusion |",
         "|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         ratio = (
             f"{r['select_action_ms'] / base['select_action_ms']:.2f}x" if base else "n/a (diffusion not run)"
         )
+        threads = r.get("train_threads", "unknown")
         lines.append(
-            f"| {r['policy']} | {r['avg_max_reward']:.3f} | {r['pc_success']:.1f} % | {duration(r['train_time_s'])} "
+            f"| {r['policy']} | {r['avg_max_reward']:.3f} | {r['pc_success']:.1f} % "
+            f"| {duration(r['train_time_s'])} ({threads}) "
             f"| {r['predict_action_chunk_ms']:.2f} | {r['select_action_ms']:.2f} | {ratio} |"
         )
     return "\n".join(lines)
@@ -399,8 +404,8 @@ def main(argv: list[str] | None = None) -> dict:
     frames = observations(args.dataset_root, args.repo_id, 64)
     rows = []
     for policy in args.policies:
-        ckpt, train_s = train(policy, args, args.out)
-        row = {"policy": policy, "train_time_s": train_s, "checkpoint": str(ckpt)}
+        ckpt, trained = train(policy, args, args.out)
+        row = {"policy": policy, **trained, "checkpoint": str(ckpt)}
         row |= evaluate(policy, ckpt, args, args.out)
         row |= latency(ckpt, frames, args.latency_calls)
         rows.append(row)
