@@ -48,3 +48,34 @@ def frame_scale(x: Tensor, anchor_index: int, frame: str) -> float:
     y, valid = to_frame(x, anchor_index, frame, 1.0)
     values = y.permute(0, 2, 1)[valid]
     return float(values.pow(2).mean().sqrt().clamp(min=1e-8))
+
+
+# Whole trajectories (unconditional generation) have no observed point to anchor on. In their
+# displacement frame step 0 holds the start, relative to a dataset origin, and every later step its
+# per-step motion. The two get their own scales: starts spread over the workspace while steps are
+# small, and under one scale the steps would be near zero in model units (the reconstruction would
+# barely see them, and their errors add up along the cumulative sum).
+
+
+def start_displacement_scales(x: Tensor, valid: Tensor, origin: Tensor) -> tuple[float, float]:
+    """RMS of the starts around ``origin`` ``(C,)`` and of the valid per-step motions of ``x`` ``(N, C, T)``."""
+    starts = x[..., 0] - origin
+    steps = x.diff(dim=-1).permute(0, 2, 1)[valid[:, 1:] & valid[:, :-1]]
+    return (
+        float(starts.pow(2).mean().sqrt().clamp(min=1e-8)),
+        float(steps.pow(2).mean().sqrt().clamp(min=1e-8)) if steps.numel() else 1.0,
+    )
+
+
+def to_start_displacements(x: Tensor, valid: Tensor, origin: Tensor, scales: tuple[float, float]) -> Tensor:
+    """``(N, C, T)`` trajectories to ``[start - origin, x_1 - x_0, ...]`` over ``scales``; invalid steps 0."""
+    y = torch.empty_like(x)
+    y[..., 0] = (x[..., 0] - origin) / scales[0]
+    y[..., 1:] = x.diff(dim=-1) / scales[1]
+    return y * valid[:, None].to(x.dtype)
+
+
+def from_start_displacements(y: Tensor, origin: Tensor, scales: tuple[float, float]) -> Tensor:
+    """The inverse of :func:`to_start_displacements`: ``(..., C, T)`` back to positions."""
+    start = origin[..., None] + y[..., :1] * scales[0]
+    return start + torch.cat([torch.zeros_like(y[..., :1]), y[..., 1:] * scales[1]], -1).cumsum(-1)

@@ -9,9 +9,13 @@
 
 Protocol. Every full trajectory of the dataset (no windows, no conditioning: ``cond_dim = 0``) is
 one training sample on a timeline of the longest trajectory's length, shorter ones padded and
-masked. The frame is absolute position, centred on the data's mean and divided by one RMS scale:
-the histogram below is over where trajectories are, so a model must generate where, not only
-shape (an anchored frame would hand it the start point). Both methods, sfm (``SFMModel``) and the
+masked. The histogram below is over where trajectories are, so a model must generate where, not
+only shape (an anchored frame would hand it the start point). Each method is trained in each of
+``--frames``: ``absolute`` (position centred on the data's mean, divided by one RMS scale) and
+``displacement`` (step 0 is the start relative to that mean, every later step the per-step motion,
+each with its own RMS scale; ``lerobot_sfm.frames.to_start_displacements``): there atoms are
+translation-invariant pieces of motion, and a step no event covers stands still instead of jumping
+to the origin. Both methods, sfm (``SFMModel``) and the
 dense ablation (``DenseFlowModel``, the same flow network on coordinates, no primitives), are
 trained on the same data with the same steps, batch and learning rate, then generate ``n =
 round(f * N)`` trajectories for each fraction ``f`` in 5 %, 10 % and 20 % of the dataset's size
@@ -40,6 +44,7 @@ from torch import Tensor
 
 from lerobot_sfm import viz
 from lerobot_sfm.dense import DenseFlowConfig, DenseFlowModel
+from lerobot_sfm.frames import from_start_displacements, start_displacement_scales, to_start_displacements
 from lerobot_sfm.metrics import histogram_edges, jsd, occupancy_histogram
 from lerobot_sfm.model import SFMModel, SFMModelConfig
 from lerobot_sfm.train import fit
@@ -47,6 +52,7 @@ from lerobot_sfm.train import fit
 REPO = Path(__file__).resolve().parents[1]
 FRACTIONS = (0.05, 0.10, 0.20)
 METHODS = ("sfm", "dense")
+FRAMES = ("displacement", "absolute")
 # the LASA demo's sizes: on 100-step LASA trajectories an sfm step takes about 0.4 s on one busy core
 # (M = 64, K = 16 about 1.4 s), so the default run trains sfm in about 15 min and dense in about 1
 MODEL = {"num_atoms": 32, "max_atom_len": 8, "dim": 64, "depth": 2}
@@ -149,19 +155,44 @@ def train(model, y: Tensor, valid: Tensor, args, progress: bool) -> float:
     return time.perf_counter() - start
 
 
+class Frame:
+    """One of ``FRAMES`` fitted to the real trajectories: to the model frame and back."""
+
+    def __init__(self, name: str, x: Tensor, valid: Tensor) -> None:
+        self.name = name
+        points = x.permute(0, 2, 1)[valid]  # (P, C): every valid step
+        self.mean = points.mean(0)
+        if name == "absolute":
+            self.scales = (float((points - self.mean).pow(2).mean().sqrt().clamp(min=1e-8)),)
+        else:
+            self.scales = start_displacement_scales(x, valid, self.mean)
+
+    def to_model(self, x: Tensor, valid: Tensor) -> Tensor:
+        if self.name == "absolute":
+            return ((x - self.mean[:, None]) / self.scales[0]) * valid[:, None]
+        return to_start_displacements(x, valid, self.mean, self.scales)
+
+    def to_physical(self, y: Tensor) -> Tensor:
+        if self.name == "absolute":
+            return y * self.scales[0] + self.mean[:, None]
+        return from_start_displacements(y, self.mean, self.scales)
+
+
 @torch.no_grad()
-def generate(model, lengths: Tensor, mean: Tensor, scale: float) -> list[Tensor]:
+def generate(model, lengths: Tensor, frame: Frame) -> list[Tensor]:
     """Unconditional trajectories of the given lengths, cropped and back in physical units."""
     model.eval()
     y = model.generate(None, len(lengths), batch_size=1, valid_len=lengths.float())[0]  # (n, C, L)
-    x = y * scale + mean[:, None]
+    x = frame.to_physical(y)
     return [x[i, :, : int(n)].clone() for i, n in enumerate(lengths.tolist())]
 
 
 def table(rows: list[dict], fractions: list[float], counts: list[int], draws: int) -> str:
     head = " | ".join(f"JSD @ {f:.0%} (n={n})" for f, n in zip(fractions, counts, strict=True))
-    lines = [f"| method | {head} | train time (x sfm) |", "|" + "---|" * (len(fractions) + 2)]
-    base = next((r["train_s"] for r in rows if r["method"] == "sfm"), None)
+    first_sfm = next((r for r in rows if r["method"].startswith("sfm")), None)
+    base = first_sfm["train_s"] if first_sfm else None
+    unit = f"x {first_sfm['method']}" if first_sfm else "s"
+    lines = [f"| method | {head} | train time ({unit}) |", "|" + "---|" * (len(fractions) + 2)]
     for r in rows:
         cells = " | ".join(
             f"{r['jsd'][str(f)]:.4f}" + (f" ± {r['jsd_std'][str(f)]:.4f}" if draws > 1 else "")
@@ -185,6 +216,9 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--feature", default="observation.state", help="pusht: the feature (2-D or 3-D)")
     parser.add_argument("--units", help="unit name for the pictures (pusht: pixels)")
     parser.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS))
+    parser.add_argument(
+        "--frames", nargs="+", choices=FRAMES, default=list(FRAMES), help="each method is trained in each"
+    )
     parser.add_argument("--steps", type=int, help="training steps per model (default 2000; --smoke 3)")
     parser.add_argument("--batch-size", type=int, default=32)
     parser.add_argument("--lr", type=float, default=1e-3)
@@ -221,10 +255,7 @@ def main(argv: list[str] | None = None) -> dict:
     x, valid = pad(real)
     length = x.shape[-1]
     lengths = valid.sum(-1)
-    points = x.permute(0, 2, 1)[valid]  # (P, C): every valid step
-    mean = points.mean(0)
-    scale = float((points - mean).pow(2).mean().sqrt().clamp(min=1e-8))
-    y = ((x - mean[:, None]) / scale) * valid[:, None]
+    frames = {name: Frame(name, x, valid) for name in args.frames}
     n_real = len(real)
     counts = [max(1, round(f * n_real)) for f in FRACTIONS]
     print(
@@ -247,23 +278,24 @@ def main(argv: list[str] | None = None) -> dict:
                 histogram_jsd(real, [real[i] for i in torch.randperm(n_real, generator=g)[:n]], args.bins)
             )
         subsample["jsd"][str(f)], subsample["jsd_std"][str(f)] = _mean_std(vals)
-    for method in args.methods:
+    for method, frame in [(m, frames[f]) for m in args.methods for f in args.frames]:
+        name = f"{method} ({frame.name})"
         torch.manual_seed(args.seed)  # the initial weights too: the same command gives the same numbers
         model = build(method, channels, length, args)
-        train_s = train(model, y, valid, args, progress)
-        models[method] = model.config.to_dict()
-        row = {"method": method, "jsd": {}, "jsd_std": {}, "train_s": train_s}
+        train_s = train(model, frame.to_model(x, valid), valid, args, progress)
+        models[name] = model.config.to_dict()
+        row = {"method": name, "frame": frame.name, "jsd": {}, "jsd_std": {}, "train_s": train_s}
         for f, n in zip(FRACTIONS, counts, strict=True):
             vals = []
             for d in range(args.draws):
                 torch.manual_seed(args.seed + 7 + 1000 * d + n)
-                gen = generate(model, draw_lengths(n, d), mean, scale)
+                gen = generate(model, draw_lengths(n, d), frame)
                 vals.append(histogram_jsd(real, gen, args.bins))
                 if f == FRACTIONS[-1] and d == 0:
-                    shown[method] = gen
+                    shown[name] = gen
             row["jsd"][str(f)], row["jsd_std"][str(f)] = _mean_std(vals)
         rows.append(row)
-        print(f"[{method}] {json.dumps({k: v for k, v in row.items() if k != 'method'})}", flush=True)
+        print(f"[{name}] {json.dumps({k: v for k, v in row.items() if k != 'method'})}", flush=True)
     rows.append(subsample)
     for r in rows:
         if not all(math.isfinite(v) for v in r["jsd"].values()):
@@ -281,8 +313,11 @@ def main(argv: list[str] | None = None) -> dict:
             "max": int(lengths.max()),
             "mean": float(lengths.float().mean()),
         },
-        "frame": "absolute position, centred on the data mean, divided by one RMS scale",
-        "scale": scale,
+        "frames": {
+            "absolute": "position centred on the data mean, divided by one RMS scale",
+            "displacement": "step 0 the start minus the data mean, then per-step motion; one RMS scale each",
+        },
+        "scales": {name: frame.scales for name, frame in frames.items()},
         "fractions": list(FRACTIONS),
         "generated": counts,
         "draws": args.draws,

@@ -94,7 +94,8 @@ def test_b5_smoke_lasa_jsd_at_three_fractions(tmp_path):
     p = result["protocol"]
     assert p["benchmark"] == "B5" and p["fractions"] == [0.05, 0.1, 0.2] and p["trajectories"] == 21
     rows = {r["method"]: r for r in result["results"]}
-    assert set(rows) == {"sfm", "dense", "real subsample"}
+    methods = [f"{m} ({f})" for m in ("sfm", "dense") for f in ("displacement", "absolute")]
+    assert set(rows) == {*methods, "real subsample"}
     for r in rows.values():
         assert set(r["jsd"]) == {"0.05", "0.1", "0.2"}
         assert all(0.0 <= v <= math.log(2) + 1e-9 for v in r["jsd"].values()), r
@@ -102,8 +103,8 @@ def test_b5_smoke_lasa_jsd_at_three_fractions(tmp_path):
     assert (out / "generated.png").read_bytes()[:8] == PNG
     saved = viz.load_saved(out / "generated.npz")
     assert saved["kind"] == "generation" and len(saved["real"]) == 21
-    assert [len(saved["generated"][m]) for m in ("sfm", "dense")] == [4, 4]  # 20 % of 21
-    assert all(t.shape == (2, 100) for t in saved["generated"]["sfm"]), "cropped to drawn LASA lengths"
+    assert [len(saved["generated"][m]) for m in methods] == [4] * 4  # 20 % of 21
+    assert all(t.shape == (2, 100) for t in saved["generated"]["sfm (displacement)"]), "cropped to drawn lengths"
 
 
 def test_jsd_histogram_known_answers():

@@ -7,7 +7,14 @@ import torch
 
 from lerobot_sfm.data.windows import make_windows, split_tracks
 from lerobot_sfm.forecast import constant_velocity
-from lerobot_sfm.frames import frame_scale, from_frame, to_frame
+from lerobot_sfm.frames import (
+    frame_scale,
+    from_frame,
+    from_start_displacements,
+    start_displacement_scales,
+    to_frame,
+    to_start_displacements,
+)
 from lerobot_sfm.metrics import (
     ade,
     fde,
@@ -57,6 +64,26 @@ def test_frames_round_trip(frame):
     back = from_frame(y, x[..., 7], 7, frame, scale)
     torch.testing.assert_close(back, x, rtol=1e-5, atol=1e-4)
     assert valid[:, 0].all() == (frame == "position")
+
+
+def test_start_displacements_round_trip_padded_trajectories_with_a_scale_each():
+    x = torch.randn(4, 2, 15).cumsum(-1) + torch.tensor([40.0, -20.0])[:, None]
+    valid = torch.ones(4, 15, dtype=torch.bool)
+    valid[1, 9:] = False  # a shorter trajectory, zero-padded
+    x = x * valid[:, None]
+    origin = torch.tensor([1.0, 2.0])
+    scales = start_displacement_scales(x, valid, origin)
+    y = to_start_displacements(x, valid, origin, scales)
+    assert torch.equal(y[1, :, 9:], torch.zeros(2, 6)), "padding stays empty"
+    starts, steps = y[:, :, 0], y.permute(0, 2, 1)[:, 1:][valid[:, 1:]]
+    assert starts.pow(2).mean().sqrt() == pytest.approx(1.0, rel=1e-5)  # each part is O(1)
+    assert steps.pow(2).mean().sqrt() == pytest.approx(1.0, rel=1e-5)
+    back = from_start_displacements(y, origin, scales)
+    torch.testing.assert_close(back * valid[:, None], x, rtol=1e-5, atol=1e-4)
+    # a step nobody composes (zero motion) stands still instead of jumping to the origin
+    y[0, :, 5] = 0
+    held = from_start_displacements(y, origin, scales)
+    torch.testing.assert_close(held[0, :, 5], held[0, :, 4])
 
 
 def test_constant_velocity_extends_the_last_step():
