@@ -138,11 +138,11 @@ def hf_env() -> dict[str, str]:
     return env
 
 
-def run(cmd: list[str], log: Path, timeout: float | None) -> float:
+def run(cmd: list[str], log: Path, timeout: float | None, append: bool = False) -> float:
     """Run ``cmd`` with output to ``log``; returns wall seconds; on failure raises with the log's tail."""
     log.parent.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
-    with log.open("w") as f:
+    with log.open("a" if append else "w") as f:
         f.write(" ".join(cmd) + "\n\n")
         f.flush()
         proc = subprocess.run(
@@ -177,51 +177,99 @@ def ensure_dataset(root: Path, repo_id: str, episodes: int | None) -> Path:
     return root
 
 
+def checkpoint_step(checkpoint: Path) -> int:
+    """The training step a LeRobot checkpoint folder (``checkpoints/<step>`` or ``last``) was saved at."""
+    return int(json.loads((checkpoint / "training_state" / "training_step.json").read_text())["step"])
+
+
+def close_interrupted_segment(segments: list[dict], last: Path) -> None:
+    """Give the segment a killed run left open the time it spent up to its last checkpoint.
+
+    Steps after that checkpoint are trained again by the resumed run, so they do not count.
+    """
+    open_segment = segments[-1] if segments and "seconds" not in segments[-1] else None
+    if open_segment is None:
+        return
+    saved = last / "training_state" / "training_step.json"
+    useful = checkpoint_step(last) > open_segment["start_step"]
+    open_segment["seconds"] = max(0.0, saved.stat().st_mtime - open_segment["started"]) if useful else 0.0
+    open_segment["interrupted"] = True
+
+
 def train(policy: str, args, out: Path) -> tuple[Path, dict]:
-    """``lerobot-train`` one policy; returns (pretrained_model dir, its record: wall seconds, threads)."""
+    """``lerobot-train`` one policy; returns (pretrained_model dir, its record: wall seconds, threads).
+
+    Checkpoints are saved every ``--save-freq`` steps; with ``--reuse``, a run that was killed (a
+    session that ended, a machine that went away) resumes from its last checkpoint with LeRobot's
+    ``--resume=true``, and its training time is the sum of its segments, each counted up to the
+    last checkpoint it wrote (``train_segments.json``).
+    """
     train_dir = out / policy / "train"
     record = out / policy / "train_time.json"
-    ckpt = train_dir / "checkpoints" / "last" / "pretrained_model"
+    segments_path = out / policy / "train_segments.json"
+    last = train_dir / "checkpoints" / "last"
+    ckpt = last / "pretrained_model"
     if args.reuse and ckpt.is_dir() and record.is_file():
         done = json.loads(record.read_text())
         print(f"[{policy}] reusing {ckpt} (trained in {done['train_time_s']:.0f} s)", flush=True)
         return ckpt, {"train_time_s": done["train_time_s"], "train_threads": done.get("threads", "unknown")}
-    if train_dir.exists():
+    resume = args.reuse and ckpt.is_dir() and segments_path.is_file()
+    if train_dir.exists() and not resume:
         if not args.overwrite:
             raise SystemExit(
-                f"{train_dir} exists: pass --reuse to keep its finished checkpoint or --overwrite to retrain"
+                f"{train_dir} exists: pass --reuse to keep its finished checkpoint (or resume an "
+                f"interrupted run) or --overwrite to retrain"
             )
         shutil.rmtree(train_dir)
-    flags = sfm_flags(args.sfm_config) if policy == "sfm" else list(POLICY_FLAGS[policy])
-    if args.smoke:
-        flags += SMOKE_FLAGS[policy]
-    cmd = [
-        str(BIN / "lerobot-train"),
-        f"--policy.type={policy}",
-        f"--dataset.repo_id={args.repo_id}",
-        f"--dataset.root={args.dataset_root}",
-        f"--steps={args.steps}",
-        *TRAIN_FLAGS,
-        *flags,
-        f"--save_freq={args.steps}",
-        f"--log_freq={max(1, min(200, args.steps))}",
-        f"--output_dir={train_dir}",
-        f"--job_name=b1_{policy}",
-        "--policy.push_to_hub=false",
-        "--wandb.enable=false",
-    ]
-    if args.smoke:
-        cmd = [c for c in cmd if c != "--batch_size=64"] + ["--batch_size=8"]
-    print(f"[{policy}] training {args.steps} steps ...", flush=True)
-    seconds = run(cmd, out / policy / "train.log", timeout=None)
-    if not ckpt.is_dir():
+    segments = json.loads(segments_path.read_text()) if resume else []
+    if resume:
+        close_interrupted_segment(segments, last)
+        step = checkpoint_step(last)
+        cmd = [str(BIN / "lerobot-train"), f"--config_path={ckpt / 'train_config.json'}", "--resume=true"]
+        print(f"[{policy}] resuming at step {step} of {args.steps} from {last.resolve()} ...", flush=True)
+    else:
+        step = 0
+        flags = sfm_flags(args.sfm_config) if policy == "sfm" else list(POLICY_FLAGS[policy])
+        if args.smoke:
+            flags += SMOKE_FLAGS[policy]
+        cmd = [
+            str(BIN / "lerobot-train"),
+            f"--policy.type={policy}",
+            f"--dataset.repo_id={args.repo_id}",
+            f"--dataset.root={args.dataset_root}",
+            f"--steps={args.steps}",
+            *TRAIN_FLAGS,
+            *flags,
+            f"--save_freq={min(args.save_freq, args.steps)}",
+            f"--log_freq={max(1, min(200, args.steps))}",
+            f"--output_dir={train_dir}",
+            f"--job_name=b1_{policy}",
+            "--policy.push_to_hub=false",
+            "--wandb.enable=false",
+        ]
+        if args.smoke:
+            cmd = [c for c in cmd if c != "--batch_size=64"] + ["--batch_size=8"]
+        print(f"[{policy}] training {args.steps} steps ...", flush=True)
+    segments.append({"start_step": step, "started": time.time(), "threads": THREADS or "all cores"})
+    segments_path.parent.mkdir(parents=True, exist_ok=True)
+    segments_path.write_text(json.dumps(segments, indent=1))
+    segments[-1]["seconds"] = run(cmd, out / policy / "train.log", timeout=None, append=resume)
+    segments_path.write_text(json.dumps(segments, indent=1))
+    if not ckpt.is_dir() or checkpoint_step(last) != args.steps:
         raise RuntimeError(
-            f"[{policy}] lerobot-train finished but {ckpt} is missing; see {out / policy / 'train.log'}"
+            f"[{policy}] lerobot-train finished but {ckpt} is missing or not at step {args.steps}; "
+            f"see {out / policy / 'train.log'}"
         )
+    seconds = sum(seg["seconds"] for seg in segments)
     # the thread count goes with the time: a run reused from another day may have used other threads
-    threads = THREADS or "all cores"
-    record.write_text(json.dumps({"train_time_s": seconds, "steps": args.steps, "threads": threads}))
-    print(f"[{policy}] trained in {seconds:.0f} s", flush=True)
+    used = sorted({str(seg["threads"]) for seg in segments})
+    threads = used[0] if len(used) == 1 else "/".join(used)
+    record.write_text(
+        json.dumps(
+            {"train_time_s": seconds, "steps": args.steps, "threads": threads, "segments": len(segments)}
+        )
+    )
+    print(f"[{policy}] trained in {seconds:.0f} s ({len(segments)} segment(s))", flush=True)
     return ckpt, {"train_time_s": seconds, "train_threads": threads}
 
 
@@ -378,6 +426,12 @@ def main(argv: list[str] | None = None) -> dict:
     )
     parser.add_argument(
         "--overwrite", action="store_true", help="delete and redo existing training runs under --out"
+    )
+    parser.add_argument(
+        "--save-freq",
+        type=int,
+        default=1000,
+        help="checkpoint every n training steps, so that --reuse can resume a killed run (default 1000)",
     )
     parser.add_argument(
         "--threads",

@@ -1,6 +1,7 @@
 """scripts/bench_pusht.py --smoke: train, evaluate and time sfm and act end to end, table and JSON."""
 
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -35,7 +36,7 @@ def test_bench_smoke_writes_table_and_json(tmp_path_factory, tmp_path):
     assert (ckpt / "primitive_library" / "library.safetensors").is_file() and (ckpt / "README.md").is_file()
 
     md = (out / "results.md").read_text()
-    assert md.startswith("| policy | avg_max_reward | pc_success | train time | predict_action_chunk ms")
+    assert md.startswith("| policy | avg_max_reward | pc_success | train time (threads) | predict_action_chunk ms")
     assert "| sfm |" in md and "| act |" in md and "n/a (diffusion not run)" in md
     assert md.strip() in proc.stdout
 
@@ -70,3 +71,41 @@ def test_bench_smoke_writes_table_and_json(tmp_path_factory, tmp_path):
     assert [r["policy"] for r in b7_result["training"]] == ["sfm", "act"]
     assert all(r["samples_per_s"] > 0 and r["data_s_per_batch"] > 0 for r in b7_result["training"])
     assert "| steps | predict_action_chunk ms" in (b7 / "results.md").read_text()
+
+
+@pytest.mark.slow
+def test_bench_resumes_a_killed_training_from_its_last_checkpoint(tmp_path_factory, tmp_path):
+    dataset = state_dataset(tmp_path_factory.getbasetemp())
+    out = tmp_path / "b1"
+    cmd = [sys.executable, str(REPO / "scripts" / "bench_pusht.py"), "--smoke", "--out", str(out)]
+    cmd += ["--dataset-root", str(dataset), "--repo-id", REPO_ID, "--policies", "sfm"]
+    cmd += ["--steps", "4", "--save-freq", "2", "--threads", "1"]
+    first = subprocess.run(cmd, env=hf_env(tmp_path), capture_output=True, text=True, timeout=300, cwd=REPO)
+    assert first.returncode == 0, first.stdout[-2000:] + first.stderr[-4000:]
+
+    # leave what a kill just after the step-2 checkpoint leaves: 'last' at 2, no record, the segment open
+    policy_dir = out / "sfm"
+    checkpoints = policy_dir / "train" / "checkpoints"
+    shutil.rmtree(checkpoints / "000004")
+    (checkpoints / "last").unlink()
+    (checkpoints / "last").symlink_to("000002")
+    (policy_dir / "train_time.json").unlink()
+    segments_path = policy_dir / "train_segments.json"
+    segments = json.loads(segments_path.read_text())
+    del segments[-1]["seconds"]
+    segments_path.write_text(json.dumps(segments))
+
+    resumed = subprocess.run(
+        [*cmd, "--reuse"], env=hf_env(tmp_path), capture_output=True, text=True, timeout=300, cwd=REPO
+    )
+    assert resumed.returncode == 0, resumed.stdout[-2000:] + resumed.stderr[-4000:]
+    assert "[sfm] resuming at step 2 of 4" in resumed.stdout
+    state = json.loads((checkpoints / "last" / "training_state" / "training_step.json").read_text())
+    assert state["step"] == 4
+    segments = json.loads(segments_path.read_text())
+    assert [seg["start_step"] for seg in segments] == [0, 2] and segments[0]["interrupted"]
+    assert segments[0]["seconds"] >= 0 and segments[1]["seconds"] > 0
+    record = json.loads((policy_dir / "train_time.json").read_text())
+    assert record["segments"] == 2 and record["threads"] == "1"
+    assert record["train_time_s"] == pytest.approx(segments[0]["seconds"] + segments[1]["seconds"])
+    assert "lerobot-train --config_path=" in (policy_dir / "train.log").read_text(), "log appended"
