@@ -104,7 +104,9 @@ def test_b5_smoke_lasa_jsd_at_three_fractions(tmp_path):
     saved = viz.load_saved(out / "generated.npz")
     assert saved["kind"] == "generation" and len(saved["real"]) == 21
     assert [len(saved["generated"][m]) for m in methods] == [4] * 4  # 20 % of 21
-    assert all(t.shape == (2, 100) for t in saved["generated"]["sfm (displacement)"]), "cropped to drawn lengths"
+    assert all(t.shape == (2, 100) for t in saved["generated"]["sfm (displacement)"]), (
+        "cropped to drawn lengths"
+    )
 
 
 def test_jsd_histogram_known_answers():

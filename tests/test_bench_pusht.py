@@ -36,7 +36,9 @@ def test_bench_smoke_writes_table_and_json(tmp_path_factory, tmp_path):
     assert (ckpt / "primitive_library" / "library.safetensors").is_file() and (ckpt / "README.md").is_file()
 
     md = (out / "results.md").read_text()
-    assert md.startswith("| policy | avg_max_reward | pc_success | train time (threads) | predict_action_chunk ms")
+    assert md.startswith(
+        "| policy | avg_max_reward | pc_success | train time (threads) | predict_action_chunk ms"
+    )
     assert "| sfm |" in md and "| act |" in md and "n/a (diffusion not run)" in md
     assert md.strip() in proc.stdout
 
