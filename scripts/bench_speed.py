@@ -12,7 +12,8 @@ All in this process, one thread by default (``--threads``), on the B1 checkpoint
    function as B1's table).
 2. **ODE steps** of sfm (1, 2, 4, 10 Euler steps; one Euler step is the endpoint prediction
    ``R_flow`` at ``t = 0`` that the joint loss trains): latency, its ratio to one forward pass of the
-   velocity network, and the accuracy each gives on the first ``--accuracy-frames`` dataset frames:
+   velocity network (both under ``no_grad``, timed in alternating rounds, the median of the
+   per-round ratios, so that load on a shared machine cancels), and the accuracy each gives on the first ``--accuracy-frames`` dataset frames:
    the mean L2 distance (normalized action units) of the chunk to the recorded chunk, and to the
    10-step chunk from the same noise. ``--eval-episodes N`` also runs lerobot-eval (B1's flags) at
    each step count for pc_success / avg_max_reward.
@@ -67,6 +68,20 @@ def timed(fn, calls: int, warmup: int = 3) -> float:
     return (time.perf_counter() - start) / calls * 1e3
 
 
+def timed_pair(a, b, calls: int, rounds: int = 5) -> tuple[float, float, float]:
+    """ms per call of ``a()`` and of ``b()``, and the median over ``rounds`` of their per-round ratio.
+
+    The two are timed in alternating rounds, so a load that comes and goes on a shared machine
+    slows both sides of the ratio alike; the medians drop the rounds it hit hardest.
+    """
+    a_ms, b_ms = [], []
+    for _ in range(rounds):
+        a_ms.append(timed(a, calls))
+        b_ms.append(timed(b, calls))
+    ratios = sorted(x / y for x, y in zip(a_ms, b_ms, strict=True))
+    return sorted(a_ms)[rounds // 2], sorted(b_ms)[rounds // 2], ratios[rounds // 2]
+
+
 def chunk_targets(dataset_root: Path, repo_id: str, cfg, pre, count: int) -> tuple[list[dict], torch.Tensor]:
     """The first ``count`` frames with sfm's observation window, and their recorded action chunks
     (normalized, ``(count, chunk, A)``), through the policy's own preprocessor."""
@@ -100,8 +115,10 @@ def ode_steps(ckpt: Path, args) -> list[dict]:
     h = model.encode_context(policy._context(batches[0]))
     z, t = noise[:1], torch.zeros(1)
     valid_len = torch.full((1,), float(length))
-    with torch.no_grad():  # as in sampling: no autograd graph in either number of the ratio
-        forward_ms = timed(lambda: model.velocity_field(z, t, h, None, valid_len), args.latency_calls)
+
+    @torch.no_grad()  # as in sampling: no autograd graph in either number of the ratio
+    def forward() -> None:
+        model.velocity_field(z, t, h, None, valid_len)
 
     def chunks(steps: int) -> torch.Tensor:
         model.config.sample_steps = steps
@@ -113,12 +130,14 @@ def ode_steps(ckpt: Path, args) -> list[dict]:
     for steps in STEP_COUNTS:
         pred = chunks(steps)  # leaves sample_steps at ``steps`` for the timing below
         policy.reset()
-        chunk_ms = timed(lambda: policy.predict_action_chunk(batches[0], noise=noise[:1]), args.latency_calls)
+        chunk_ms, forward_ms, ratio = timed_pair(
+            lambda: policy.predict_action_chunk(batches[0], noise=noise[:1]), forward, args.latency_calls
+        )
         rows.append(
             {
                 "steps": steps,
                 "predict_action_chunk_ms": chunk_ms,
-                "ratio_to_one_forward": chunk_ms / forward_ms,
+                "ratio_to_one_forward": ratio,
                 "velocity_forward_ms": forward_ms,
                 "l2_to_recorded": float((pred - targets).norm(dim=-1).mean()),
                 "l2_to_10_steps": float((pred - reference).norm(dim=-1).mean()),
