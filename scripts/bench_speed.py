@@ -296,6 +296,7 @@ def main(argv: list[str] | None = None) -> dict:
         args.latency_calls, args.accuracy_frames, args.train_batches = 3, 4, 3
         args.batch_size = 8
     torch.set_num_threads(args.threads)
+    bench_pusht.THREADS = args.threads  # the closed-loop lerobot-eval runs get the same thread count
     found = [p for p in bench_pusht.POLICIES if (checkpoint(args.b1, p) / "config.json").is_file()]
     if not found:
         raise SystemExit(
