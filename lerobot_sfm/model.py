@@ -406,14 +406,16 @@ class SFMModel(nn.Module):
 
         scale = c.guidance if guidance is None else guidance
         fn = guided(velocity, scale if h is not None else 1.0)
-        z1 = integrate(fn, noise, steps or c.sample_steps, sampler or c.sampler, project)
+        with self.dictionary.frozen():  # the atoms do not change between network steps
+            z1 = integrate(fn, noise, steps or c.sample_steps, sampler or c.sampler, project)
         return one_per_onset((z1 > 0.5).to(noise.dtype) * onsets, z1)
 
     @torch.no_grad()
     def generate(self, cond: Tensor | None = None, num_samples: int = 1, **kwargs) -> Tensor:
         """Sampled trajectories ``(B, num_samples, C, L)`` in the model's frame."""
-        events = self.sample_placement(cond, num_samples, **kwargs)
-        x = self.decode(events, None if cond is None else cond.repeat_interleave(num_samples, dim=0))
+        with self.dictionary.frozen():
+            events = self.sample_placement(cond, num_samples, **kwargs)
+            x = self.decode(events, None if cond is None else cond.repeat_interleave(num_samples, dim=0))
         return x.reshape(-1, num_samples, *x.shape[1:])
 
     @torch.no_grad()

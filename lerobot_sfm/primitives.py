@@ -13,6 +13,9 @@ keeps the lengths learnable.
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+
 import torch
 from torch import Tensor, nn
 
@@ -51,29 +54,60 @@ class PrimitiveDictionary(nn.Module):
         width = max_len / 2 if init_width is None else float(init_width)
         frac = min(max((width - 1) / max(max_len - 1, 1), 1e-3), 1 - 1e-3)
         self.width_logits = nn.Parameter(torch.full((num_atoms,), float(torch.logit(torch.tensor(frac)))))
+        self._frozen: dict[str, Tensor] | None = None
+
+    @contextmanager
+    def frozen(self) -> Iterator[None]:
+        """Inside this block (without gradients) each derived tensor is computed once.
+
+        Sampling asks for them at every network step and again for synthesis while the parameters
+        stay put; outside the block, and wherever gradients are on, they are computed afresh.
+        Nested blocks share the outer one's tensors.
+        """
+        if self._frozen is not None or torch.is_grad_enabled():
+            yield
+            return
+        self._frozen = {}
+        try:
+            yield
+        finally:
+            self._frozen = None
+
+    def _derived(self, name: str, compute: Callable[[], Tensor]) -> Tensor:
+        if self._frozen is None or torch.is_grad_enabled():
+            return compute()
+        if name not in self._frozen:
+            self._frozen[name] = compute()
+        return self._frozen[name]
 
     def soft_widths(self) -> Tensor:
         """``(M,)`` soft widths ``w_j`` in ``(1, K)``."""
         if not self.use_length_mask:
             return torch.full_like(self.width_logits, float(self.max_len))
-        return 1 + (self.max_len - 1) * torch.sigmoid(self.width_logits)
+        return self._derived("soft_widths", lambda: 1 + (self.max_len - 1) * torch.sigmoid(self.width_logits))
 
     def length_masks(self) -> Tensor:
         """``(M, K)`` soft length masks ``m_{j,s}``."""
         if not self.use_length_mask:
             return torch.ones(self.num_atoms, self.max_len, device=self.atoms.device)
         s = torch.arange(self.max_len, device=self.atoms.device, dtype=self.atoms.dtype)
-        return torch.sigmoid(self.alpha * (self.soft_widths()[:, None] - s - 0.5))
+        return self._derived(
+            "length_masks", lambda: torch.sigmoid(self.alpha * (self.soft_widths()[:, None] - s - 0.5))
+        )
 
     def effective_atoms(self) -> Tensor:
         """``(M, C, K)`` masked atoms ``dt_j = d_j * m_j``: the segments that synthesis copies."""
-        return self.atoms * self.length_masks()[:, None, :]
+        return self._derived("effective_atoms", lambda: self.atoms * self.length_masks()[:, None, :])
 
     def integer_widths(self) -> Tensor:
         """``(M,)`` integer lengths ``round(w_j)`` in ``1..K``; the backward pass sees ``w_j``."""
-        w = self.soft_widths()
-        hard = w.detach().round().clamp(1, self.max_len)
-        return hard + w - w.detach()
+
+        def compute() -> Tensor:
+            w = self.soft_widths()
+            hard = w.detach().round().clamp(1, self.max_len)
+            return hard + w - w.detach()
+
+        return self._derived("integer_widths", compute)
 
     @torch.no_grad()
     def init_from_segments(self, trajectories: Tensor, valid: Tensor | None = None, generator=None) -> None:

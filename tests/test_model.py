@@ -100,6 +100,28 @@ def test_guidance_costs_two_network_calls_a_step_and_follows_its_formula():
     assert calls == [False]
 
 
+def test_frozen_dictionary_computes_each_derived_tensor_once_and_only_inside_the_block():
+    model = small_model().eval()
+    d = model.dictionary
+    with torch.no_grad():
+        fresh = d.effective_atoms()
+        with d.frozen():
+            first = d.effective_atoms()
+            assert d.effective_atoms() is first and torch.equal(first, fresh)  # computed once
+            with d.frozen():  # nested: the outer block's tensors
+                assert d.effective_atoms() is first
+        d.atoms.add_(1.0)  # the parameters change after the block
+        assert not torch.equal(d.effective_atoms(), first)
+    with d.frozen():  # with gradients on nothing is kept: training sees its own graph
+        assert d.effective_atoms().requires_grad and d.effective_atoms() is not d.effective_atoms()
+    _, cond = batch(2)
+    noise = torch.randn(2, 8, 16)
+    with torch.no_grad():
+        plain = model.decode(model.sample_placement(cond, 1, noise=noise), cond)
+        with d.frozen():
+            assert torch.equal(model.decode(model.sample_placement(cond, 1, noise=noise), cond), plain)
+
+
 def test_fixed_noise_gives_identical_samples():
     model = small_model().eval()
     _, cond = batch(2)

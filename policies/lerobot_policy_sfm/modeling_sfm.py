@@ -189,8 +189,9 @@ class SFMPolicy(PreTrainedPolicy):
                 k: torch.stack(list(q), dim=1) for k, q in self._queues.items() if k != ACTION and len(q)
             }
         cond = self._context(batch)
-        events = self.model.sample_placement(cond, 1, noise=noise)
-        x = self.model.decode(events, cond)
+        with self.model.dictionary.frozen():  # one set of effective atoms for the flow and the synthesis
+            events = self.model.sample_placement(cond, 1, noise=noise)
+            x = self.model.decode(events, cond)
         self._last_placement, self._last_events = events, None
         return self._from_model_frame(x, batch)
 
