@@ -19,7 +19,8 @@ All in this process, one thread by default (``--threads``), on the B1 checkpoint
    each step count for pc_success / avg_max_reward.
 3. **Training throughput**: samples per second of the policy update (forward, backward, AdamW step,
    each policy's own optimizer preset) on the same real batches for sfm, diffusion and act
-   (data loading excluded and reported on its own: it is LeRobot's and the same for all).
+   (data loading excluded and reported on its own: it is LeRobot's and the same for all), and a
+   torch.profiler table of where sfm's step goes (self CPU time by operator).
 
 Writes ``results.json`` and ``results.md`` under ``--out``. The geometry-term table of B7 comes from
 ``scripts/bench_geometry.py``.
@@ -211,13 +212,37 @@ def training_throughput(policy_name: str, ckpt: Path, args) -> dict:
     for batch in batches[1:]:
         step(batch)
     update_s = (time.perf_counter() - start) / (len(batches) - 1)
-    return {
+    row = {
         "policy": policy_name,
         "update_s": update_s,
         "samples_per_s": args.batch_size / update_s,
         "data_s_per_batch": data_s,
         "samples_per_s_with_data": args.batch_size / (update_s + data_s),
     }
+    if policy_name == "sfm":
+        row["profile"] = profile_ops(step, batches[1:], args.profile_ops)
+    return row
+
+
+def profile_ops(step, batches: list[dict], top: int) -> list[dict]:
+    """Where a training step's CPU time goes: the ``top`` operators by self time (torch.profiler)."""
+    from torch.profiler import ProfilerActivity, profile
+
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        for batch in batches:
+            step(batch)
+    events = [e for e in prof.key_averages() if not e.key.startswith("autograd::engine")]
+    total = sum(e.self_cpu_time_total for e in events)
+    ranked = sorted(events, key=lambda e: -e.self_cpu_time_total)[:top]
+    return [
+        {
+            "op": e.key,
+            "share": e.self_cpu_time_total / total,
+            "ms_per_step": e.self_cpu_time_total / 1e3 / len(batches),
+            "calls_per_step": e.count / len(batches),
+        }
+        for e in ranked
+    ]
 
 
 def tables(result: dict) -> str:
@@ -268,6 +293,19 @@ def tables(result: dict) -> str:
                 f"| {r['policy']} | {r['update_s']:.3f} | {r['samples_per_s']:.0f} | {r['data_s_per_batch']:.3f} "
                 f"| {r['samples_per_s_with_data']:.0f} |"
             )
+        profile = next((r["profile"] for r in result["training"] if r.get("profile")), None)
+        if profile:
+            lines += [
+                "",
+                "Where an sfm training step goes (torch.profiler, self CPU time by operator, top ones):",
+                "",
+                "| operator | share | ms/step | calls/step |",
+                "|---|---|---|---|",
+            ]
+            lines += [
+                f"| {p['op']} | {p['share']:.1%} | {p['ms_per_step']:.1f} | {p['calls_per_step']:.0f} |"
+                for p in profile
+            ]
     return "\n".join(lines)
 
 
@@ -284,6 +322,9 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--accuracy-frames", type=int, default=64)
     parser.add_argument("--train-batches", type=int, default=11, help="batches per policy (first is warm-up)")
     parser.add_argument("--batch-size", type=int, default=64)
+    parser.add_argument(
+        "--profile-ops", type=int, default=12, help="operators listed in the sfm step profile"
+    )
     parser.add_argument("--eval-episodes", type=int, default=0, help="closed-loop episodes per step count")
     parser.add_argument(
         "--eval-steps", type=int, nargs="+", default=list(STEP_COUNTS), help="step counts run closed loop"

@@ -72,6 +72,9 @@ def test_bench_smoke_writes_table_and_json(tmp_path_factory, tmp_path):
     assert set(b7_result["closed_loop"]) == {"1"} and 0 <= b7_result["closed_loop"]["1"]["pc_success"] <= 100
     assert [r["policy"] for r in b7_result["training"]] == ["sfm", "act"]
     assert all(r["samples_per_s"] > 0 and r["data_s_per_batch"] > 0 for r in b7_result["training"])
+    profile = b7_result["training"][0]["profile"]
+    assert len(profile) == 12 and all(0 < p["share"] <= 1 for p in profile)
+    assert profile == sorted(profile, key=lambda p: -p["share"]) and "| operator | share |" in proc.stdout
     assert "| steps | predict_action_chunk ms" in (b7 / "results.md").read_text()
 
 
