@@ -44,11 +44,16 @@ def test_owned_steps_are_verbatim_atom_columns(seed):
                 assert torch.equal(x[i, :, t], torch.zeros(c)), (i, t)
 
 
+def straight_through_events(*shape: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Random logits and the binary straight-through placement they give, ``(B, M, L)``."""
+    logits = torch.randn(*shape, requires_grad=True)
+    q = torch.sigmoid(logits)
+    return logits, (q > 0.5).float() + q - q.detach()
+
+
 def test_gate_is_one_hot_forward_and_differentiable_backward():
     d = PrimitiveDictionary(3, 2, 4)
-    logits = torch.randn(2, 3, 10, requires_grad=True)
-    q = torch.sigmoid(logits)
-    events = (q > 0.5).float() + q - q.detach()
+    logits, events = straight_through_events(2, 3, 10)
     g = gate(events, d.integer_widths(), d.length_masks())
     assert set(g.detach().sum((1, 2)).unique().tolist()) <= {0.0, 1.0}  # one owner or none per step
     synthesize(g, d.effective_atoms()).pow(2).sum().backward()
@@ -58,9 +63,7 @@ def test_gate_is_one_hot_forward_and_differentiable_backward():
 
 def test_gate_without_gradients_is_the_forward_value_of_the_gate_with_them():
     d = PrimitiveDictionary(5, 2, 4)
-    logits = torch.randn(3, 5, 12, requires_grad=True)
-    q = torch.sigmoid(logits)
-    events = (q > 0.5).float() + q - q.detach()
+    _, events = straight_through_events(3, 5, 12)
     with_grad = gate(events, d.integer_widths(), d.length_masks())
     assert with_grad.requires_grad
     with torch.no_grad():  # the inference path skips the straight-through surrogate
