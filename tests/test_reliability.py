@@ -113,13 +113,10 @@ def test_atoms_seeded_under_ddp_are_identical_on_every_rank(tmp_path):
 
 
 def _last_step(out: Path) -> int:
-    done = [
-        int(d.name)
-        for d in (out / "checkpoints").glob("[0-9]*")
-        if (d / "pretrained_model" / "model.safetensors").is_file()
-        and (d / "training_state" / "training_step.json").is_file()
-    ]
-    return max(done, default=0)
+    """The step of ``checkpoints/last``: LeRobot points it at a checkpoint only once all of it (weights,
+    then the training state, whose step file comes first) is written, so it is the one to resume from."""
+    last = out / "checkpoints" / "last"
+    return int(last.resolve().name) if last.exists() else 0
 
 
 @pytest.mark.slow
@@ -134,14 +131,14 @@ def test_kill_9_then_resume_from_last_checkpoint(pusht_dataset, tmp_path):  # no
         while _last_step(out) < 5 and proc.poll() is None and time.monotonic() < deadline:
             time.sleep(0.2)
         assert proc.poll() is None, "training ended before it could be killed"
-        assert _last_step(out) >= 5, "no checkpoint within 180 s"
+        last = _last_step(out)  # complete; 'last' may move on (or briefly vanish) while we kill
+        assert last >= 5, "no checkpoint within 180 s"
         os.kill(proc.pid, signal.SIGKILL)
     finally:
         if proc.poll() is None:
             proc.kill()
         proc.wait(timeout=30)
     assert proc.returncode == -signal.SIGKILL
-    last = _last_step(out)
     # every checkpoint folder on disk is complete: nothing half-written, no staging leftovers
     for ckpt in (out / "checkpoints").glob("[0-9]*"):
         model = ckpt / "pretrained_model"
