@@ -13,7 +13,8 @@ All in this process, one thread by default (``--threads``), on the B1 checkpoint
 2. **ODE steps** of sfm (1, 2, 4, 10 Euler steps; one Euler step is the endpoint prediction
    ``R_flow`` at ``t = 0`` that the joint loss trains): latency, its ratio to one forward pass of the
    velocity network (both under ``no_grad``, timed in alternating rounds, the median of the
-   per-round ratios, so that load on a shared machine cancels), and the accuracy each gives on the first ``--accuracy-frames`` dataset frames:
+   per-round ratios, so that load on a shared machine cancels), and the accuracy each gives on the
+   first ``--accuracy-frames`` dataset frames:
    the mean L2 distance (normalized action units) of the chunk to the recorded chunk, and to the
    10-step chunk from the same noise. ``--eval-episodes N`` also runs lerobot-eval (B1's flags) at
    each step count for pc_success / avg_max_reward.
