@@ -16,7 +16,8 @@ only shape (an anchored frame would hand it the start point). Each method is tra
 each with its own RMS scale; ``lerobot_sfm.frames.to_start_displacements``): there atoms are
 translation-invariant pieces of motion, and a step no event covers stands still instead of jumping
 to the origin. The methods, sfm (``SFMModel``; ``sfm-time-tokens`` adds one flow token per time
-step beside the atom tokens, ``SFMModelConfig.time_tokens``) and the
+step beside the atom tokens, ``SFMModelConfig.time_tokens``; ``sfm-residual`` adds the learned
+correction on top of the synthesis, ``SFMModelConfig.residual``) and the
 dense ablation (``DenseFlowModel``, the same flow network on coordinates, no primitives), are
 trained on the same data with the same steps, batch and learning rate, then generate ``n =
 round(f * N)`` trajectories for each fraction ``f`` in 5 %, 10 % and 20 % of the dataset's size
@@ -52,7 +53,9 @@ from lerobot_sfm.train import fit
 
 REPO = Path(__file__).resolve().parents[1]
 FRACTIONS = (0.05, 0.10, 0.20)
-METHODS = ("sfm", "sfm-time-tokens", "dense")  # sfm-time-tokens: SFMModelConfig(time_tokens=True)
+# the sfm variants and the SFMModelConfig options each one sets
+SFM_VARIANTS = {"sfm": {}, "sfm-time-tokens": {"time_tokens": True}, "sfm-residual": {"residual": True}}
+METHODS = (*SFM_VARIANTS, "dense")
 FRAMES = ("displacement", "absolute")
 # the LASA demo's sizes: on 100-step LASA trajectories an sfm step takes about 0.4 s on one busy core
 # (M = 64, K = 16 about 1.4 s), so the default run trains sfm in about 15 min and dense in about 1
@@ -134,10 +137,9 @@ def build(method: str, channels: int, length: int, args):
         if getattr(args, key) is not None:
             sizes[key] = getattr(args, key)
     sizes["max_atom_len"] = min(sizes["max_atom_len"], length)
-    if method.startswith("sfm"):
-        time_tokens = method == "sfm-time-tokens"
+    if method in SFM_VARIANTS:
         return SFMModel(
-            SFMModelConfig(channels=channels, length=length, cond_dim=0, time_tokens=time_tokens, **sizes)
+            SFMModelConfig(channels=channels, length=length, cond_dim=0, **SFM_VARIANTS[method], **sizes)
         )
     shared = {k: v for k, v in sizes.items() if k in DenseFlowConfig.__dataclass_fields__}
     return DenseFlowModel(DenseFlowConfig(channels=channels, length=length, cond_dim=0, **shared))
@@ -220,7 +222,7 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--feature", default="observation.state", help="pusht: the feature (2-D or 3-D)")
     parser.add_argument("--units", help="unit name for the pictures (pusht: pixels)")
     parser.add_argument(
-        "--methods", nargs="+", choices=METHODS, default=["sfm", "dense"], help="sfm-time-tokens: opt in"
+        "--methods", nargs="+", choices=METHODS, default=["sfm", "dense"], help="the sfm variants: opt in"
     )
     parser.add_argument(
         "--frames", nargs="+", choices=FRAMES, default=list(FRAMES), help="each method is trained in each"

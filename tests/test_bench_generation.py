@@ -6,6 +6,7 @@ import math
 import os
 import subprocess
 import sys
+from argparse import Namespace
 from pathlib import Path
 
 import pytest
@@ -107,6 +108,16 @@ def test_b5_smoke_lasa_jsd_at_three_fractions(tmp_path):
     assert all(t.shape == (2, 100) for t in saved["generated"]["sfm (displacement)"]), (
         "cropped to drawn lengths"
     )
+
+
+def test_b5_sfm_variants_build_the_options_they_name():
+    b5 = script("bench_unconditional")
+    sizes = Namespace(smoke=True, num_atoms=None, max_atom_len=None, dim=None, depth=None)
+    for method, options in b5.SFM_VARIANTS.items():
+        model = b5.build(method, 2, 20, sizes)
+        assert model.config.time_tokens == options.get("time_tokens", False), method
+        assert model.config.residual == options.get("residual", False), method
+        assert (model.residual is not None) == model.config.residual, method
 
 
 def test_jsd_histogram_known_answers():
