@@ -2,7 +2,8 @@
 
 Nothing here knows LeRobot; the actor and the loss that wrap the trained policy (and its
 normalization) live in ``policies/lerobot_policy_sfm/torchrl_sfm.py`` and plug into these helpers.
-No other ``lerobot_sfm`` module imports this one: torchrl stays an optional dependency.
+No other ``lerobot_sfm`` module imports this one, and this one imports torchrl and tensordict only
+inside the functions that use them: importing ``lerobot_sfm.rl`` (its keys) needs neither.
 
 Keys follow TorchRL's VLA schema (``torchrl.data.vla.schema``): observations under
 ``("observation", "state")`` / ``("observation", "environment_state")`` shaped ``(*B, n_obs_steps, D)``,
@@ -14,17 +15,22 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
-from tensordict import NonTensorData, TensorDict, TensorDictBase
-from tensordict.nn import TensorDictModuleBase
 from torch import Tensor
-from torchrl.data.vla.schema import ACTION_CHUNK_KEY, ACTION_IS_PAD_KEY, STATE_KEY
-from torchrl.envs.utils import ExplorationType, exploration_type
 
 from .library import PrimitiveLibrary
 
+if TYPE_CHECKING:
+    from tensordict import TensorDict, TensorDictBase
+    from tensordict.nn import TensorDictModuleBase
+
+# torchrl.data.vla.schema's keys (a test checks they are still torchrl's)
+STATE_KEY = ("observation", "state")
+ACTION_CHUNK_KEY = ("vla_action", "chunk")
+ACTION_IS_PAD_KEY = "action_is_pad"
 ENV_STATE_KEY = ("observation", "environment_state")
 EVENTS_KEY = ("sfm", "events")  # (B, M, H) binary onsets of the events that own chunk steps
 OWNED_KEY = ("sfm", "owned")  # (B, M, H) steps each of those events owns
@@ -60,6 +66,8 @@ def chunk_noise(td: TensorDictBase, shape: tuple[int, ...], key=NOISE_KEY) -> Te
 
     None lets the model draw fresh Gaussian noise (exploration RANDOM, the default).
     """
+    from torchrl.envs.utils import ExplorationType, exploration_type
+
     noise = td.get(key, None)
     if noise is not None:
         if tuple(noise.shape) != tuple(shape):
@@ -176,16 +184,20 @@ def chunked_actor(actor: TensorDictModuleBase, chunk_size: int, n_action_steps: 
 
 
 @torch.no_grad()
-def evaluate(env, policy: TensorDictModuleBase, episodes: int, episode_length: int) -> dict:
+def evaluate(
+    env, policy: TensorDictModuleBase, episodes: int, episode_length: int, deterministic: bool = True
+) -> dict:
     """Success rate and mean max reward (coverage / 0.95, clipped to 1) over ``episodes`` episodes.
 
-    Runs a ``Collector`` with exploration DETERMINISTIC (zero flow noise) on the batched ``env``
+    Runs a ``Collector`` with exploration DETERMINISTIC (zero flow noise; ``deterministic=False``:
+    RANDOM, fresh noise every chunk as lerobot-eval draws it) on the batched ``env``
     from ``make_pusht_env``; episodes are ordered as lerobot-eval orders them (episode ``j`` of env
     ``i`` is number ``j * num_envs + i``). Success is gym-pusht's ``is_success`` (coverage > 0.95)
     at any step, as lerobot-eval counts it. ``env`` must be fresh (its resets draw the seeds in
     turn); the collector closes it at the end.
     """
     from torchrl.collectors import Collector
+    from torchrl.envs.utils import ExplorationType
 
     b = env.batch_size[0]
     rounds = math.ceil(episodes / b)
@@ -194,7 +206,7 @@ def evaluate(env, policy: TensorDictModuleBase, episodes: int, episode_length: i
         policy,
         frames_per_batch=b * episode_length,
         total_frames=rounds * b * episode_length,
-        exploration_type=ExplorationType.DETERMINISTIC,
+        exploration_type=ExplorationType.DETERMINISTIC if deterministic else ExplorationType.RANDOM,
     )
     done_eps: dict[int, tuple[float, bool]] = {}
     count = [0] * b
@@ -284,6 +296,7 @@ def training_windows(sample: TensorDictBase, slice_len: int, n_obs_steps: int, c
     ``action_is_pad`` ``(N, chunk_size)`` (built by ``ActionChunkTransform``; steps past the slice
     are padded and masked), the layout LeRobot's delta indices give a policy.
     """
+    from tensordict import TensorDict
     from torchrl.envs.transforms import ActionChunkTransform
 
     td = sample.reshape(-1, slice_len)
@@ -309,6 +322,8 @@ def training_windows(sample: TensorDictBase, slice_len: int, n_obs_steps: int, c
 def library_to_tensordict(library: PrimitiveLibrary) -> TensorDict:
     """The library as a TensorDict: ``atoms`` ``(M, C, K)``, ``width_logits``, ``usage`` ``(M,)``,
     ``effective_atoms``, ``widths``, and ``alpha`` / ``frame`` / ``scale`` / ``info`` as non-tensor data."""
+    from tensordict import NonTensorData, TensorDict
+
     m = library.atoms.shape[0]
     td = TensorDict(
         {
@@ -350,4 +365,6 @@ def save_library_tensordict(library: PrimitiveLibrary, directory: str | Path) ->
 
 def load_library_tensordict(directory: str | Path) -> PrimitiveLibrary:
     """Load a library written by ``save_library_tensordict``."""
+    from tensordict import TensorDict
+
     return library_from_tensordict(TensorDict.load_memmap(Path(directory)))

@@ -178,6 +178,7 @@ def test_torchrl_eval_agrees_with_lerobot_eval(checkpoint, tmp_path):
             "--batch-size=2",
             f"--episode-length={EPISODE_LENGTH}",
             f"--output={tmp_path / 'torchrl.json'}",
+            f"--compare={eval_dir / 'eval_info.json'}",
         ],
         capture_output=True,
         text=True,
