@@ -191,6 +191,10 @@ def test_torchrl_eval_agrees_with_lerobot_eval(checkpoint, tmp_path):
     assert ours["n_episodes"] == theirs["n_episodes"] == EPISODES
     assert ours["pc_success"] == theirs["pc_success"]
     assert abs(ours["avg_max_reward"] - theirs["avg_max_reward"]) <= 0.05, (ours, theirs)
+    paired = ours["compared_with"]  # --compare read lerobot-eval's episodes back, in the same order
+    assert paired["their_avg_max_reward"] == pytest.approx(theirs["avg_max_reward"])
+    assert paired["mean_difference"] == pytest.approx(ours["avg_max_reward"] - theirs["avg_max_reward"])
+    assert "TorchRL - lerobot-eval per episode" in out.stdout
 
 
 def test_library_tensordict_round_trip(tmp_path):
@@ -215,3 +219,24 @@ def test_library_tensordict_round_trip(tmp_path):
     again = PrimitiveLibrary.load(tmp_path / "lib")
     torch.testing.assert_close(again.effective_atoms, library.effective_atoms)
     assert torch.equal(again.integer_widths, library.integer_widths)
+
+
+def test_keys_are_torchrls_and_the_method_imports_no_framework():
+    """``lerobot_sfm`` (``rl`` included) imports neither LeRobot nor TorchRL nor TensorDict at import
+    time, and ``rl``'s copies of the VLA keys are still the ones torchrl's schema defines."""
+    from torchrl.data.vla import schema
+
+    assert (rl.STATE_KEY, rl.ACTION_CHUNK_KEY, rl.ACTION_IS_PAD_KEY) == (
+        schema.STATE_KEY,
+        schema.ACTION_CHUNK_KEY,
+        schema.ACTION_IS_PAD_KEY,
+    )
+    code = (
+        "import importlib, pkgutil, sys, lerobot_sfm\n"
+        "for m in pkgutil.walk_packages(lerobot_sfm.__path__, 'lerobot_sfm.'):\n"
+        "    importlib.import_module(m.name)\n"
+        "print(sorted({k.split('.')[0] for k in sys.modules} & {'lerobot', 'torchrl', 'tensordict'}))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=REPO)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip() == "[]", f"lerobot_sfm imported {out.stdout.strip()}"
