@@ -21,8 +21,8 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import Tensor, nn
 
-from .flow import AdaLNBlock, ConditionedTransformer, guided, integrate, interpolate, sinusoidal
-from .model import check_finite
+from .flow import AdaLNBlock, ConditionedTransformer, interpolate, sinusoidal
+from .model import check_finite, sample_flow
 
 
 @dataclass
@@ -229,72 +229,13 @@ class DenseFlowModel(nn.Module):
 
     # ----------------------------------------------------------------------------- sampling
     @torch.no_grad()
-    def generate(
-        self,
-        cond: Tensor | None = None,
-        num_samples: int = 1,
-        noise: Tensor | None = None,
-        steps: int | None = None,
-        sampler: str | None = None,
-        guidance: float | None = None,
-        valid_len: Tensor | None = None,
-        batch_size: int | None = None,
-        known: Tensor | None = None,
-        known_mask: Tensor | None = None,
-    ) -> Tensor:
+    def generate(self, cond: Tensor | None = None, num_samples: int = 1, **options) -> Tensor:
         """Sampled trajectories ``(B, num_samples, C, L)`` in the model's frame.
 
-        ``noise`` ``(B * num_samples, C, L)`` fixes ``Z_0`` (zeros: the deterministic sample);
-        samples of one context are consecutive rows. ``known`` ``(B, C, L)`` coordinates with
-        ``known_mask`` ``(B, 1, L)`` fix those steps (an observed prefix) by replacement along the
-        path, as :meth:`SFMModel.sample_placement` fixes known onsets: after the last step they
-        equal ``known`` exactly. Steps at or past ``valid_len`` ``(B * num_samples,)`` are zero.
+        ``options`` are :func:`~lerobot_sfm.model.sample_flow`'s, as for
+        :meth:`SFMModel.sample_placement`: there ``known`` ``(B, C, L)`` coordinates with
+        ``known_mask`` ``(B, 1, L)`` fix those steps (an observed prefix) exactly. Steps at or past
+        ``valid_len`` are zero.
         """
-        c = self.config
-        self.check_inputs(cond=cond)
-        if batch_size is None:
-            batch_size = cond.shape[0] if cond is not None else 1
-        n = batch_size * num_samples
-        device = self.velocity.null_context.device
-        shape = (n, c.channels, c.length)
-        if noise is None:
-            noise = c.sigma * torch.randn(*shape, device=device)
-        elif noise.shape != shape:
-            raise ValueError(f"noise must be {shape}, got {tuple(noise.shape)}")
-        h = self.encode_context(cond)
-        if h is not None:
-            h = h.repeat_interleave(num_samples, dim=0)
-        if valid_len is None:
-            valid_len = torch.full((n,), float(c.length), device=device)
-        elif valid_len.shape != (n,):
-            raise ValueError(f"valid_len must be (B * num_samples,) = ({n},), got {tuple(valid_len.shape)}")
-        inside = (torch.arange(c.length, device=device)[None] < valid_len[:, None]).to(noise.dtype)[:, None]
-        null = torch.ones(n, dtype=torch.bool, device=device)
-
-        def velocity(z: Tensor, t: Tensor, use_null: bool) -> Tensor:
-            return self.velocity_field(z, t, h, null if use_null else None, valid_len)
-
-        project = None
-        if known is not None or known_mask is not None:
-            if known is None or known_mask is None:
-                raise ValueError("known and known_mask go together: pass both or neither")
-            if known.shape != (batch_size, c.channels, c.length):
-                raise ValueError(
-                    f"known must be (B, C, L) = {(batch_size, c.channels, c.length)}, got {tuple(known.shape)}"
-                )
-            if known_mask.shape != (batch_size, 1, c.length):
-                raise ValueError(
-                    f"known_mask must be (B, 1, L) = {(batch_size, 1, c.length)}, got {tuple(known_mask.shape)}"
-                )
-            check_finite("known", known)
-            known = known.to(noise.dtype).repeat_interleave(num_samples, dim=0)
-            keep = known_mask.bool().repeat_interleave(num_samples, dim=0)
-
-            def project(z: Tensor, t: float) -> Tensor:
-                # where, not a blend: at t = 1 the known steps are ``known`` bit for bit
-                return torch.where(keep, (1 - t) * noise + t * known, z)
-
-        scale = c.guidance if guidance is None else guidance
-        fn = guided(velocity, scale if h is not None else 1.0)
-        x = integrate(fn, noise, steps or c.sample_steps, sampler or c.sampler, project) * inside
-        return x.reshape(batch_size, num_samples, c.channels, c.length)
+        x, inside = sample_flow(self, self.config.channels, cond, num_samples, **options)
+        return (x * inside).reshape(-1, num_samples, *x.shape[1:])

@@ -128,6 +128,83 @@ def check_finite(name: str, value: Tensor) -> None:
         raise ValueError(f"{name} holds NaN or inf (first at index {bad}); clean or drop those samples")
 
 
+@torch.no_grad()
+def sample_flow(
+    model: nn.Module,
+    rows: int,
+    cond: Tensor | None = None,
+    num_samples: int = 1,
+    *,
+    noise: Tensor | None = None,
+    steps: int | None = None,
+    sampler: str | None = None,
+    guidance: float | None = None,
+    valid_len: Tensor | None = None,
+    batch_size: int | None = None,
+    known: Tensor | None = None,
+    known_mask: Tensor | None = None,
+) -> tuple[Tensor, Tensor]:
+    """Integrate a model's flow from ``Z_0`` to ``Z_1`` ``(B * num_samples, rows, L)``; also the mask
+    ``(B * num_samples, 1, L)`` of the steps before ``valid_len``.
+
+    The sampler of :class:`SFMModel` (``rows = M``, placements) and of the dense ablation (``rows =
+    C``, coordinates): ``model`` has ``config`` (``length``, ``sigma``, ``guidance``,
+    ``sample_steps``, ``sampler``), ``check_inputs``, ``encode_context`` and ``velocity_field``.
+    ``noise`` fixes ``Z_0`` (zeros: the deterministic sample); samples of one context are
+    consecutive rows. ``valid_len`` ``(B * num_samples,)`` is each sample's timeline length
+    (default ``L``). ``known`` ``(B, rows, L)`` with ``known_mask`` ``(B, 1, L)`` fixes those steps
+    by replacement along the path (inpainting): after the last step they equal ``known`` exactly.
+    Guidance (default ``config.guidance``) applies only with a context.
+    """
+    c = model.config
+    model.check_inputs(cond=cond)
+    if batch_size is None:
+        batch_size = cond.shape[0] if cond is not None else 1
+    n = batch_size * num_samples
+    device = next(model.parameters()).device
+    shape = (n, rows, c.length)
+    if noise is None:
+        noise = c.sigma * torch.randn(*shape, device=device)
+    elif noise.shape != shape:
+        raise ValueError(f"noise must be (B * num_samples, {rows}, L) = {shape}, got {tuple(noise.shape)}")
+    h = model.encode_context(cond)
+    if h is not None:
+        h = h.repeat_interleave(num_samples, dim=0)
+    if valid_len is None:
+        valid_len = torch.full((n,), float(c.length), device=device)
+    elif valid_len.shape != (n,):
+        raise ValueError(f"valid_len must be (B * num_samples,) = ({n},), got {tuple(valid_len.shape)}")
+    inside = (torch.arange(c.length, device=device)[None] < valid_len[:, None]).to(noise.dtype)[:, None]
+    null = torch.ones(n, dtype=torch.bool, device=device)
+
+    def velocity(z: Tensor, t: Tensor, use_null: bool) -> Tensor:
+        return model.velocity_field(z, t, h, null if use_null else None, valid_len)
+
+    project = None
+    if known is not None or known_mask is not None:
+        if known is None or known_mask is None:
+            raise ValueError("known and known_mask go together: pass both or neither")
+        if known.shape != (batch_size, rows, c.length):
+            raise ValueError(
+                f"known must be (B, {rows}, L) = {(batch_size, rows, c.length)}, got {tuple(known.shape)}"
+            )
+        if known_mask.shape != (batch_size, 1, c.length):
+            raise ValueError(
+                f"known_mask must be (B, 1, L) = {(batch_size, 1, c.length)}, got {tuple(known_mask.shape)}"
+            )
+        check_finite("known", known)
+        known = known.to(noise.dtype).repeat_interleave(num_samples, dim=0)
+        keep = known_mask.bool().repeat_interleave(num_samples, dim=0)
+
+        def project(z: Tensor, t: float) -> Tensor:
+            # where, not a blend: at t = 1 the known steps are ``known`` bit for bit
+            return torch.where(keep, (1 - t) * noise + t * known, z)
+
+    scale = c.guidance if guidance is None else guidance
+    fn = guided(velocity, scale if h is not None else 1.0)
+    return integrate(fn, noise, steps or c.sample_steps, sampler or c.sampler, project), inside
+
+
 class ResidualCorrection(nn.Module):
     """A small correction ``r(D(R), h)`` on top of the synthesis, ``(B, C, L)``.
 
@@ -364,62 +441,17 @@ class SFMModel(nn.Module):
 
     # ----------------------------------------------------------------------------- sampling
     @torch.no_grad()
-    def sample_placement(
-        self,
-        cond: Tensor | None = None,
-        num_samples: int = 1,
-        noise: Tensor | None = None,
-        steps: int | None = None,
-        sampler: str | None = None,
-        guidance: float | None = None,
-        valid_len: Tensor | None = None,
-        batch_size: int | None = None,
-        known: Tensor | None = None,
-        known_mask: Tensor | None = None,
-    ) -> Tensor:
+    def sample_placement(self, cond: Tensor | None = None, num_samples: int = 1, **options) -> Tensor:
         """Binary placements ``(B * num_samples, M, L)`` integrated from noise, thresholded at 0.5.
 
-        ``noise`` ``(B * num_samples, M, L)`` fixes ``Z_0`` (zeros: the deterministic sample);
-        samples of one context are consecutive rows. ``known`` ``(B, M, L)`` placements with
-        ``known_mask`` ``(B, 1, L)`` fix those onset columns (for instance the events that explain
-        an observed prefix); the flow fills in the rest around them.
+        ``options`` are :func:`sample_flow`'s (``noise``, ``steps``, ``sampler``, ``guidance``,
+        ``valid_len``, ``batch_size``, ``known``, ``known_mask``); ``known`` ``(B, M, L)`` placements
+        with ``known_mask`` ``(B, 1, L)`` fix those onset columns (for instance the events that
+        explain an observed prefix); the flow fills in the rest around them.
         """
-        c = self.config
-        self.check_inputs(cond=cond)
-        if batch_size is None:
-            batch_size = cond.shape[0] if cond is not None else 1
-        n = batch_size * num_samples
-        device = self.dictionary.atoms.device
-        if noise is None:
-            noise = c.sigma * torch.randn(n, self.dictionary.num_atoms, c.length, device=device)
-        elif noise.shape != (n, self.dictionary.num_atoms, c.length):
-            raise ValueError(
-                f"noise must be {(n, self.dictionary.num_atoms, c.length)}, got {tuple(noise.shape)}"
-            )
-        h = self.encode_context(cond)
-        if h is not None:
-            h = h.repeat_interleave(num_samples, dim=0)
-        if valid_len is None:
-            valid_len = torch.full((n,), float(c.length), device=device)
-        onsets = (torch.arange(c.length, device=device)[None] < valid_len[:, None]).to(noise.dtype)[:, None]
-        null = torch.ones(n, dtype=torch.bool, device=device)
-
-        def velocity(z: Tensor, t: Tensor, use_null: bool) -> Tensor:
-            return self.velocity_field(z, t, h, null if use_null else None, valid_len)
-
-        project = None
-        if known is not None:
-            known = known.repeat_interleave(num_samples, dim=0)
-            keep = known_mask.to(noise.dtype).repeat_interleave(num_samples, dim=0)
-
-            def project(z: Tensor, t: float) -> Tensor:
-                return keep * ((1 - t) * noise + t * known) + (1 - keep) * z
-
-        scale = c.guidance if guidance is None else guidance
-        fn = guided(velocity, scale if h is not None else 1.0)
         with self.dictionary.frozen():  # the atoms do not change between network steps
-            z1 = integrate(fn, noise, steps or c.sample_steps, sampler or c.sampler, project)
-        return one_per_onset((z1 > 0.5).to(noise.dtype) * onsets, z1)
+            z1, onsets = sample_flow(self, self.dictionary.num_atoms, cond, num_samples, **options)
+        return one_per_onset((z1 > 0.5).to(z1.dtype) * onsets, z1)
 
     @torch.no_grad()
     def generate(self, cond: Tensor | None = None, num_samples: int = 1, **kwargs) -> Tensor:

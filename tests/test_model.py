@@ -237,6 +237,25 @@ def test_bad_config_and_context_raise_value_errors():
         model.loss(x, cond=cond.clone().fill_(float("nan")))
 
 
+def test_sampling_bad_inputs_raise_value_errors():
+    """sfm's sampler is the dense ablation's (``sample_flow``): the same checks, on placements."""
+    model = small_model()
+    _, cond = batch(2)
+    m, length = model.dictionary.num_atoms, model.config.length
+    with pytest.raises(ValueError, match=r"noise must be \(B \* num_samples, 8, L\)"):
+        model.sample_placement(cond, 3, noise=torch.zeros(2, m, length))
+    with pytest.raises(ValueError, match="valid_len must be"):
+        model.sample_placement(cond, 3, valid_len=torch.full((2,), 8.0))
+    with pytest.raises(ValueError, match=r"known must be \(B, 8, L\)"):
+        model.sample_placement(cond, 1, known=torch.zeros(2, 2, length), known_mask=torch.ones(2, 1, length))
+    with pytest.raises(ValueError, match="both or neither"):
+        model.sample_placement(cond, 1, known_mask=torch.ones(2, 1, length))
+    with pytest.raises(ValueError, match="known holds NaN"):
+        model.sample_placement(
+            cond, 1, known=torch.full((2, m, length), float("nan")), known_mask=torch.ones(2, 1, length)
+        )
+
+
 def test_same_seed_same_loss_and_samples():
     x, cond = batch()
     out = []
