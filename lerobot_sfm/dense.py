@@ -22,7 +22,7 @@ import torch
 from torch import Tensor, nn
 
 from .flow import AdaLNBlock, ConditionedTransformer, interpolate, sinusoidal
-from .model import check_finite, sample_flow
+from .model import check_batch, sample_flow
 
 
 @dataclass
@@ -160,32 +160,7 @@ class DenseFlowModel(nn.Module):
         self, x: Tensor | None = None, valid: Tensor | None = None, cond: Tensor | None = None
     ) -> None:
         """Raise ``ValueError`` naming the problem for a trajectory batch of the wrong kind."""
-        c = self.config
-        if x is not None:
-            if x.dim() != 3:
-                raise ValueError(
-                    f"trajectories must be (batch, channels, length) = (B, {c.channels}, {c.length}), "
-                    f"got rank {x.dim()} shape {tuple(x.shape)}"
-                )
-            if x.shape[1] != c.channels:
-                raise ValueError(
-                    f"trajectories have {x.shape[1]} coordinates but the model generates {c.channels}: "
-                    f"build the model with channels={x.shape[1]} or select the matching features"
-                )
-            if x.shape[2] != c.length:
-                raise ValueError(
-                    f"trajectories have {x.shape[2]} steps but the timeline is length={c.length}; pad "
-                    f"shorter ones and pass a validity mask"
-                )
-            check_finite("trajectory", x)
-        if valid is not None and x is not None and valid.shape != (x.shape[0], x.shape[2]):
-            raise ValueError(f"valid must be (B, L) = {(x.shape[0], x.shape[2])}, got {tuple(valid.shape)}")
-        if cond is not None:
-            if c.cond_dim == 0:
-                raise ValueError("this model is unconditional (cond_dim=0) but a context was given")
-            if cond.dim() != 2 or cond.shape[1] != c.cond_dim:
-                raise ValueError(f"context must be (B, {c.cond_dim}), got {tuple(cond.shape)}")
-            check_finite("context", cond)
+        check_batch(self.config, x, valid, cond)
 
     # ----------------------------------------------------------------------------- flow
     def encode_context(self, cond: Tensor | None) -> Tensor | None:

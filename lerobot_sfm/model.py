@@ -128,6 +128,51 @@ def check_finite(name: str, value: Tensor) -> None:
         raise ValueError(f"{name} holds NaN or inf (first at index {bad}); clean or drop those samples")
 
 
+def check_batch(
+    config,
+    x: Tensor | None = None,
+    valid: Tensor | None = None,
+    cond: Tensor | None = None,
+    min_length: int | None = None,
+    maker: str = "the model generates",
+) -> None:
+    """Raise ``ValueError`` naming the problem for a batch that does not fit ``config`` (its
+    ``channels``, ``length`` and ``cond_dim``): trajectories ``x`` ``(B, C, L)``, ``valid`` ``(B, L)``,
+    the context ``cond`` ``(B, cond_dim)``. With ``min_length`` any timeline of at least that many
+    steps is accepted instead of exactly ``length``; ``maker`` says what makes the coordinates."""
+    c = config
+    if x is not None:
+        if x.dim() != 3:
+            raise ValueError(
+                f"trajectories must be (batch, channels, length) = (B, {c.channels}, {c.length}), "
+                f"got rank {x.dim()} shape {tuple(x.shape)}"
+            )
+        if x.shape[1] != c.channels:
+            raise ValueError(
+                f"trajectories have {x.shape[1]} coordinates but {maker} {c.channels}: "
+                f"build the model with channels={x.shape[1]} or select the matching features"
+            )
+        if min_length is not None and x.shape[2] < min_length:
+            raise ValueError(
+                f"trajectories have {x.shape[2]} steps, fewer than the longest atom (max_atom_len="
+                f"{min_length}); pad them or use a dictionary of shorter atoms"
+            )
+        if min_length is None and x.shape[2] != c.length:
+            raise ValueError(
+                f"trajectories have {x.shape[2]} steps but the timeline is length={c.length}; pad "
+                f"shorter ones and pass a validity mask"
+            )
+        check_finite("trajectory", x)
+    if valid is not None and x is not None and valid.shape != (x.shape[0], x.shape[2]):
+        raise ValueError(f"valid must be (B, L) = {(x.shape[0], x.shape[2])}, got {tuple(valid.shape)}")
+    if cond is not None:
+        if c.cond_dim == 0:
+            raise ValueError("this model is unconditional (cond_dim=0) but a context was given")
+        if cond.dim() != 2 or cond.shape[1] != c.cond_dim:
+            raise ValueError(f"context must be (B, {c.cond_dim}), got {tuple(cond.shape)}")
+        check_finite("context", cond)
+
+
 @torch.no_grad()
 def sample_flow(
     model: nn.Module,
@@ -290,36 +335,8 @@ class SFMModel(nn.Module):
         (placement encoder, synthesis) is convolutional in time; only the flow is tied to ``length``.
         """
         c = self.config
-        if x is not None:
-            if x.dim() != 3:
-                raise ValueError(
-                    f"trajectories must be (batch, channels, length) = (B, {c.channels}, {c.length}), "
-                    f"got rank {x.dim()} shape {tuple(x.shape)}"
-                )
-            if x.shape[1] != c.channels:
-                raise ValueError(
-                    f"trajectories have {x.shape[1]} coordinates but the dictionary composes {c.channels}: "
-                    f"build the model with channels={x.shape[1]} or select the matching features"
-                )
-            if any_length and x.shape[2] < c.max_atom_len:
-                raise ValueError(
-                    f"trajectories have {x.shape[2]} steps, fewer than the longest atom (max_atom_len="
-                    f"{c.max_atom_len}); pad them or use a dictionary of shorter atoms"
-                )
-            if not any_length and x.shape[2] != c.length:
-                raise ValueError(
-                    f"trajectories have {x.shape[2]} steps but the timeline is length={c.length}; pad "
-                    f"shorter ones and pass a validity mask"
-                )
-            check_finite("trajectory", x)
-        if valid is not None and x is not None and valid.shape != (x.shape[0], x.shape[2]):
-            raise ValueError(f"valid must be (B, L) = {(x.shape[0], x.shape[2])}, got {tuple(valid.shape)}")
-        if cond is not None:
-            if c.cond_dim == 0:
-                raise ValueError("this model is unconditional (cond_dim=0) but a context was given")
-            if cond.dim() != 2 or cond.shape[1] != c.cond_dim:
-                raise ValueError(f"context must be (B, {c.cond_dim}), got {tuple(cond.shape)}")
-            check_finite("context", cond)
+        min_length = c.max_atom_len if any_length else None
+        check_batch(c, x, valid, cond, min_length=min_length, maker="the dictionary composes")
 
     # ----------------------------------------------------------------------------- dictionary side
     def onset_mask(self, valid: Tensor) -> Tensor:
