@@ -22,7 +22,7 @@ import torch
 from torch import Tensor, nn
 
 from .flow import AdaLNBlock, ConditionedTransformer, interpolate, sinusoidal
-from .model import check_batch, sample_flow
+from .model import check_batch, context_encoder, sample_flow
 
 
 @dataclass
@@ -140,17 +140,7 @@ class DenseFlowModel(nn.Module):
         super().__init__()
         config.validate()
         self.config = c = config
-        self.context_encoder = (
-            nn.Sequential(
-                nn.Linear(c.cond_dim, c.context_hidden),
-                nn.GELU(),
-                nn.Linear(c.context_hidden, c.context_hidden),
-                nn.GELU(),
-                nn.Linear(c.context_hidden, c.dim),
-            )
-            if c.cond_dim > 0
-            else None
-        )
+        self.context_encoder = context_encoder(c)
         self.velocity = DenseVelocityNet(
             c.length, c.channels, c.dim, c.depth, c.heads, cond_dim=c.dim if c.cond_dim else 0
         )

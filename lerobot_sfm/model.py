@@ -128,6 +128,21 @@ def check_finite(name: str, value: Tensor) -> None:
         raise ValueError(f"{name} holds NaN or inf (first at index {bad}); clean or drop those samples")
 
 
+def context_encoder(config) -> nn.Module | None:
+    """The prefix/context encoder, an MLP from ``cond_dim`` features to the flow's width ``dim``
+    (hidden ``context_hidden``); None for an unconditional model (``cond_dim = 0``)."""
+    c = config
+    if c.cond_dim == 0:
+        return None
+    return nn.Sequential(
+        nn.Linear(c.cond_dim, c.context_hidden),
+        nn.GELU(),
+        nn.Linear(c.context_hidden, c.context_hidden),
+        nn.GELU(),
+        nn.Linear(c.context_hidden, c.dim),
+    )
+
+
 def check_batch(
     config,
     x: Tensor | None = None,
@@ -294,17 +309,7 @@ class SFMModel(nn.Module):
             self.placement = PlacementEncoder(c.channels, c.num_atoms, c.encoder_hidden, c.init_rate)
         else:
             self.placement = PlacementTable(c.num_trajectories, c.num_atoms, c.length, c.init_rate)
-        self.context_encoder = (
-            nn.Sequential(
-                nn.Linear(c.cond_dim, c.context_hidden),
-                nn.GELU(),
-                nn.Linear(c.context_hidden, c.context_hidden),
-                nn.GELU(),
-                nn.Linear(c.context_hidden, c.dim),
-            )
-            if c.cond_dim > 0
-            else None
-        )
+        self.context_encoder = context_encoder(c)
         self.velocity = VelocityNet(
             c.length,
             c.channels,
