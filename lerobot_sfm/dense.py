@@ -21,7 +21,7 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import Tensor, nn
 
-from .flow import AdaLNBlock, ConditionedTransformer, interpolate, sinusoidal
+from .flow import ConditionedTransformer, interpolate, sinusoidal
 from .model import check_batch, context_encoder, sample_flow
 
 
@@ -94,17 +94,7 @@ class DenseVelocityNet(ConditionedTransformer):
             persistent=False,
         )
         self.position = nn.Linear(dim, dim)
-        self.time = nn.Sequential(nn.Linear(dim, dim), nn.SiLU(), nn.Linear(dim, dim))
-        self.timeline = nn.Linear(dim, dim)
-        self.context = nn.Linear(cond_dim, dim) if cond_dim > 0 else None
-        self.null_context = nn.Parameter(torch.zeros(dim))
-        self.blocks = nn.ModuleList(AdaLNBlock(dim, heads) for _ in range(depth))
-        self.norm_out = nn.LayerNorm(dim, elementwise_affine=False)
-        self.modulation_out = nn.Linear(dim, 2 * dim)
-        self.head = nn.Linear(dim, channels)
-        for layer in (self.modulation_out, self.head):
-            nn.init.zeros_(layer.weight)
-            nn.init.zeros_(layer.bias)
+        self.add_conditioned_layers(dim, depth, heads, cond_dim, out_features=channels)
 
     def forward(
         self,

@@ -66,13 +66,30 @@ class AdaLNBlock(nn.Module):
 class ConditionedTransformer(nn.Module):
     """What the velocity networks share: time and context conditioning, AdaLN blocks, output head.
 
-    Holds no parameters itself; a subclass registers ``time``, ``timeline``, ``context``,
-    ``null_context``, ``blocks``, ``norm_out``, ``modulation_out`` and ``head`` in its own order (the
-    order fixes the initial weights that a seed gives), and supplies the tokens.
+    A subclass registers its token embeddings first, then calls :meth:`add_conditioned_layers` (the
+    order of registration fixes the initial weights that a seed gives), and supplies the tokens.
     """
 
     length: int
     dim: int
+
+    def add_conditioned_layers(
+        self, dim: int, depth: int, heads: int, cond_dim: int, out_features: int
+    ) -> None:
+        """Register ``time``, ``timeline``, ``context``, ``null_context``, ``blocks``, ``norm_out``,
+        ``modulation_out`` and ``head`` (``dim`` to ``out_features``), in that order; the output
+        modulation and the head start at zero, so an untrained network predicts zero velocity."""
+        self.time = nn.Sequential(nn.Linear(dim, dim), nn.SiLU(), nn.Linear(dim, dim))
+        self.timeline = nn.Linear(dim, dim)
+        self.context = nn.Linear(cond_dim, dim) if cond_dim > 0 else None
+        self.null_context = nn.Parameter(torch.zeros(dim))
+        self.blocks = nn.ModuleList(AdaLNBlock(dim, heads) for _ in range(depth))
+        self.norm_out = nn.LayerNorm(dim, elementwise_affine=False)
+        self.modulation_out = nn.Linear(dim, 2 * dim)
+        self.head = nn.Linear(dim, out_features)
+        for layer in (self.modulation_out, self.head):
+            nn.init.zeros_(layer.weight)
+            nn.init.zeros_(layer.bias)
 
     def condition(
         self, time: Tensor, context: Tensor | None, drop: Tensor | None, valid_len: Tensor
@@ -139,17 +156,7 @@ class VelocityNet(ConditionedTransformer):
         self.row_in = nn.Linear(length, dim)
         self.duration = nn.Sequential(nn.Linear(dim, dim), nn.SiLU(), nn.Linear(dim, dim))
         self.shape = nn.Linear(channels * max_len, dim)
-        self.time = nn.Sequential(nn.Linear(dim, dim), nn.SiLU(), nn.Linear(dim, dim))
-        self.timeline = nn.Linear(dim, dim)
-        self.context = nn.Linear(cond_dim, dim) if cond_dim > 0 else None
-        self.null_context = nn.Parameter(torch.zeros(dim))
-        self.blocks = nn.ModuleList(AdaLNBlock(dim, heads) for _ in range(depth))
-        self.norm_out = nn.LayerNorm(dim, elementwise_affine=False)
-        self.modulation_out = nn.Linear(dim, 2 * dim)
-        self.head = nn.Linear(dim, length)
-        for layer in (self.modulation_out, self.head):
-            nn.init.zeros_(layer.weight)
-            nn.init.zeros_(layer.bias)
+        self.add_conditioned_layers(dim, depth, heads, cond_dim, out_features=length)
         self.step_position = self.step_head = None
         if time_tokens:  # registered last: without them a seed gives the same weights as before
             self.register_buffer(
