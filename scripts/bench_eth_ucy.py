@@ -184,6 +184,7 @@ def run_method(
     path = args.out / "rows" / f"{group}__{label}.json".replace("/", "_").replace(" ", "_")
     if args.reuse and path.exists():
         saved = json.loads(path.read_text())
+        saved["settings"] = method_settings(saved["settings"])  # rows saved with the whole cfg compare too
         if saved["settings"] != made_by:
             changed = sorted(
                 k
@@ -218,7 +219,15 @@ def row_settings(
             for k in ("smoke", "samples", "guidance", "val_windows", "seed", "eval_batch")
         },
     }
-    return json.loads(json.dumps(made_by))
+    return method_settings(json.loads(json.dumps(made_by)))
+
+
+def method_settings(made_by: dict) -> dict:
+    """``made_by`` without the settings its method does not read: only sfm reads ``cfg["sfm"]``
+    (so a dense or constant-velocity row is reused by a run that changes only sfm's options)."""
+    if made_by["method"] == "sfm" or "sfm" not in made_by["cfg"]:
+        return made_by
+    return {**made_by, "cfg": {k: v for k, v in made_by["cfg"].items() if k != "sfm"}}
 
 
 def evaluate_method(

@@ -268,6 +268,17 @@ def test_bench_rows_are_reused_across_processes_and_only_with_the_same_settings(
     cmd += ["--out", str(out), *root, "--scenes", "eth", "--reuse", "--seed", "1"]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120, cwd=REPO)
     assert proc.returncode != 0 and "seed differ" in proc.stderr and "without --reuse" in proc.stderr
+    # an sfm-only option changes sfm's row, not the baselines': theirs are reused, sfm's is not
+    printed = []
+    baselines = ["--methods", "constant velocity", "dense"]
+    run_script(
+        "bench_eth_ucy.py", out, *root, "--scenes", "eth", "--reuse", "--residual", *baselines, stdout=printed
+    )
+    assert printed[0].count(": reused ") == 2
+    proc = subprocess.run(
+        [*cmd[:-2], "--residual", "--methods", "sfm"], capture_output=True, text=True, timeout=120, cwd=REPO
+    )
+    assert proc.returncode != 0 and "cfg differ" in proc.stderr
 
 
 @pytest.fixture(scope="module")
