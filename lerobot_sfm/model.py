@@ -203,6 +203,7 @@ def sample_flow(
     batch_size: int | None = None,
     known: Tensor | None = None,
     known_mask: Tensor | None = None,
+    temperature: float = 1.0,
 ) -> tuple[Tensor, Tensor]:
     """Integrate a model's flow from ``Z_0`` to ``Z_1`` ``(B * num_samples, rows, L)``; also the mask
     ``(B * num_samples, 1, L)`` of the steps before ``valid_len``.
@@ -211,7 +212,8 @@ def sample_flow(
     C``, coordinates): ``model`` has ``config`` (``length``, ``sigma``, ``guidance``,
     ``sample_steps``, ``sampler``), ``check_inputs``, ``encode_context`` and ``velocity_field``.
     ``noise`` fixes ``Z_0`` (zeros: the deterministic sample); samples of one context are
-    consecutive rows. ``valid_len`` ``(B * num_samples,)`` is each sample's timeline length
+    consecutive rows; without it ``Z_0`` is drawn with std ``temperature * sigma`` (0: the
+    deterministic sample). ``valid_len`` ``(B * num_samples,)`` is each sample's timeline length
     (default ``L``). ``known`` ``(B, rows, L)`` with ``known_mask`` ``(B, 1, L)`` fixes those steps
     by replacement along the path (inpainting): after the last step they equal ``known`` exactly.
     Guidance (default ``config.guidance``) applies only with a context.
@@ -223,8 +225,10 @@ def sample_flow(
     n = batch_size * num_samples
     device = next(model.parameters()).device
     shape = (n, rows, c.length)
+    if temperature < 0:
+        raise ValueError(f"temperature must be >= 0 (0: the deterministic sample), got {temperature}")
     if noise is None:
-        noise = c.sigma * torch.randn(*shape, device=device)
+        noise = temperature * c.sigma * torch.randn(*shape, device=device)
     elif noise.shape != shape:
         raise ValueError(f"noise must be (B * num_samples, {rows}, L) = {shape}, got {tuple(noise.shape)}")
     h = model.encode_context(cond)
@@ -467,7 +471,7 @@ class SFMModel(nn.Module):
         """Binary placements ``(B * num_samples, M, L)`` integrated from noise, thresholded at 0.5.
 
         ``options`` are :func:`sample_flow`'s (``noise``, ``steps``, ``sampler``, ``guidance``,
-        ``valid_len``, ``batch_size``, ``known``, ``known_mask``); ``known`` ``(B, M, L)`` placements
+        ``valid_len``, ``batch_size``, ``known``, ``known_mask``, ``temperature``); ``known`` ``(B, M, L)`` placements
         with ``known_mask`` ``(B, 1, L)`` fix those onset columns (for instance the events that
         explain an observed prefix); the flow fills in the rest around them.
         """

@@ -207,6 +207,18 @@ def test_nan_observation_raises_value_error():
         policy.forward(batch)
 
 
+def test_sample_temperature_zero_gives_the_deterministic_chunk_every_time():
+    obs = observation(train_batch(seed=1))
+    cold = make_policy(sample_temperature=0.0).eval()
+    warm = make_policy().eval()  # the same weights (make_policy seeds), temperature 1
+    deterministic = warm.predict_action_chunk(obs, noise=torch.zeros(4, 8, 8))
+    torch.testing.assert_close(cold.predict_action_chunk(obs), deterministic, rtol=0, atol=0)
+    torch.testing.assert_close(cold.predict_action_chunk(obs), deterministic, rtol=0, atol=0)
+    assert not torch.equal(warm.predict_action_chunk(obs), warm.predict_action_chunk(obs)), "1: fresh noise"
+    with pytest.raises(ValueError, match="sample_temperature must be >= 0"):
+        make_policy(sample_temperature=-1.0)
+
+
 @pytest.mark.parametrize("time_tokens", [False, True])
 def test_save_and_load_give_identical_actions(tmp_path, time_tokens):
     policy = make_policy(time_tokens=time_tokens)

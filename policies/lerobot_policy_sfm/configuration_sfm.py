@@ -48,6 +48,8 @@ class SFMConfig(PreTrainedConfig):
         guidance: guidance scale at sampling, 1 = none. Default 1.0.
         sample_steps: ODE steps at sampling. Default 10.
         sampler: ``"euler"`` or ``"heun"``. Default ``"euler"``.
+        sample_temperature: std of the flow's source noise at inference, in units of its training
+            std (0: the deterministic chunk, ``Z_0 = 0``, every time). Default 1.0.
         time_tokens: give the flow's velocity network one token per chunk step beside its atom
             tokens (``SFMModelConfig.time_tokens``). Default False.
         residual: add a small learned correction (context-conditioned conv net) to the composed
@@ -102,6 +104,7 @@ class SFMConfig(PreTrainedConfig):
     guidance: float = 1.0
     sample_steps: int = 10
     sampler: str = "euler"
+    sample_temperature: float = 1.0
     time_tokens: bool = False
     residual: bool = False
     init_atoms_from_data: bool = True
@@ -145,6 +148,10 @@ class SFMConfig(PreTrainedConfig):
             raise ValueError(
                 f"max_atom_len ({self.max_atom_len}) must be in 1..chunk_size ({self.chunk_size}): "
                 "a primitive cannot be longer than the chunk"
+            )
+        if self.sample_temperature < 0:
+            raise ValueError(
+                f"sample_temperature must be >= 0 (0: deterministic chunks), got {self.sample_temperature}"
             )
         if self.action_frame not in ACTION_FRAMES:
             raise ValueError(f"action_frame must be one of {ACTION_FRAMES}, got {self.action_frame!r}")

@@ -182,7 +182,8 @@ class SFMPolicy(PreTrainedPolicy):
 
         Uses the queued observations after ``select_action`` filled them, else ``batch`` as given
         (``(B, n_obs_steps, ...)`` or, for one step, ``(B, ...)``). ``noise`` ``(B, M, chunk_size)``
-        fixes the flow's source sample (zeros: the deterministic chunk). The events behind it are
+        fixes the flow's source sample (zeros: the deterministic chunk); without it the sample is
+        drawn with ``config.sample_temperature`` times the training noise's std. The events behind it are
         left in ``self.last_events``.
         """
         if any(len(self._queues[k]) for k in self._queues if k != ACTION):
@@ -191,7 +192,9 @@ class SFMPolicy(PreTrainedPolicy):
             }
         cond = self._context(batch)
         with self.model.dictionary.frozen():  # one set of effective atoms for the flow and the synthesis
-            events = self.model.sample_placement(cond, 1, noise=noise)
+            events = self.model.sample_placement(
+                cond, 1, noise=noise, temperature=self.config.sample_temperature
+            )
             x = self.model.decode(events, cond)
         self._last_placement, self._last_events = events, None
         return self._from_model_frame(x, batch)
