@@ -211,9 +211,9 @@ def sample_flow(
     The sampler of :class:`SFMModel` (``rows = M``, placements) and of the dense ablation (``rows =
     C``, coordinates): ``model`` has ``config`` (``length``, ``sigma``, ``guidance``,
     ``sample_steps``, ``sampler``), ``check_inputs``, ``encode_context`` and ``velocity_field``.
-    ``noise`` fixes ``Z_0`` (zeros: the deterministic sample); samples of one context are
-    consecutive rows; without it ``Z_0`` is drawn with std ``temperature * sigma`` (0: the
-    deterministic sample). ``valid_len`` ``(B * num_samples,)`` is each sample's timeline length
+    ``noise`` fixes ``Z_0`` (zeros: the deterministic sample; samples of one context are
+    consecutive rows); without it ``Z_0`` is drawn with std ``temperature * sigma`` (0 gives the
+    deterministic sample too). ``valid_len`` ``(B * num_samples,)`` is each sample's timeline length
     (default ``L``). ``known`` ``(B, rows, L)`` with ``known_mask`` ``(B, 1, L)`` fixes those steps
     by replacement along the path (inpainting): after the last step they equal ``known`` exactly.
     Guidance (default ``config.guidance``) applies only with a context.
@@ -471,9 +471,9 @@ class SFMModel(nn.Module):
         """Binary placements ``(B * num_samples, M, L)`` integrated from noise, thresholded at 0.5.
 
         ``options`` are :func:`sample_flow`'s (``noise``, ``steps``, ``sampler``, ``guidance``,
-        ``valid_len``, ``batch_size``, ``known``, ``known_mask``, ``temperature``); ``known`` ``(B, M, L)`` placements
-        with ``known_mask`` ``(B, 1, L)`` fix those onset columns (for instance the events that
-        explain an observed prefix); the flow fills in the rest around them.
+        ``valid_len``, ``batch_size``, ``known``, ``known_mask``, ``temperature``); here ``known``
+        ``(B, M, L)`` placements with ``known_mask`` ``(B, 1, L)`` fix those onset columns (for
+        instance the events that explain an observed prefix); the flow fills in the rest around them.
         """
         with self.dictionary.frozen():  # the atoms do not change between network steps
             z1, onsets = sample_flow(self, self.dictionary.num_atoms, cond, num_samples, **options)
