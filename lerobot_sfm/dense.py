@@ -188,7 +188,7 @@ class DenseFlowModel(nn.Module):
         """Sampled trajectories ``(B, num_samples, C, L)`` in the model's frame.
 
         ``options`` are :func:`~lerobot_sfm.model.sample_flow`'s, as for
-        :meth:`SFMModel.sample_placement`: there ``known`` ``(B, C, L)`` coordinates with
+        :meth:`SFMModel.sample_placement`; here ``known`` ``(B, C, L)`` coordinates with
         ``known_mask`` ``(B, 1, L)`` fix those steps (an observed prefix) exactly. Steps at or past
         ``valid_len`` are zero.
         """

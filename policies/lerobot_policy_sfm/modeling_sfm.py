@@ -183,8 +183,8 @@ class SFMPolicy(PreTrainedPolicy):
         Uses the queued observations after ``select_action`` filled them, else ``batch`` as given
         (``(B, n_obs_steps, ...)`` or, for one step, ``(B, ...)``). ``noise`` ``(B, M, chunk_size)``
         fixes the flow's source sample (zeros: the deterministic chunk); without it the sample is
-        drawn with ``config.sample_temperature`` times the training noise's std. The events behind it are
-        left in ``self.last_events``.
+        drawn with ``config.sample_temperature`` times the training noise's std. The events behind
+        it are left in ``self.last_events``.
         """
         if any(len(self._queues[k]) for k in self._queues if k != ACTION):
             batch = {
