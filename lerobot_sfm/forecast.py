@@ -11,13 +11,14 @@ so the benchmarks compare the two on equal terms.
 
 from __future__ import annotations
 
+import math
 from dataclasses import fields
 
 import torch
 from torch import Tensor
 
 from .dense import DenseFlowConfig, DenseFlowModel
-from .frames import check_frame, frame_scale, from_frame, to_frame
+from .frames import check_frame, frame_scale, from_frame, rotate_plane, to_frame
 from .model import SFMModel, SFMModelConfig, check_finite
 from .train import fit
 
@@ -114,12 +115,18 @@ class Forecaster:
         lr: float = 1e-3,
         seed: int = 0,
         progress: bool = True,
+        rotate: bool = False,
     ) -> list[dict[str, float]]:
         """Fit the dictionary and the flow jointly on physical windows ``(N, C, T_obs + T_pred)``.
 
         ``method="dense"`` fits the flow alone (there is no dictionary to seed from segments).
+        ``rotate`` turns every training window by a random angle in the plane of its first two
+        coordinates (the ground plane of pedestrians or a flight): headings are arbitrary, so
+        this multiplies the data without inventing motion. The dictionary is seeded unrotated.
         """
         self._check(windows, self.obs_len + self.pred_len, "training windows")
+        if rotate and self.config.channels < 2:
+            raise ValueError(f"rotate needs at least 2 coordinates (a plane), got {self.config.channels}")
         torch.manual_seed(seed)
         if self.scale is None:
             self.scale = frame_scale(windows, self.anchor_index, self.frame)
@@ -127,10 +134,14 @@ class Forecaster:
         if self.method == "sfm":
             self.model.dictionary.init_from_segments(y, valid, generator=torch.Generator().manual_seed(seed))
         gen = torch.Generator().manual_seed(seed + 1)
+        turns = torch.Generator().manual_seed(seed + 2)  # its own stream: same batches as without rotate
 
         def loss_fn(step: int):
             idx = torch.randint(len(y), (batch_size,), generator=gen)
-            return self.model.loss(y[idx], valid[idx], cond[idx])
+            if not rotate:
+                return self.model.loss(y[idx], valid[idx], cond[idx])
+            y_turned = rotate_plane(y[idx], torch.rand(batch_size, generator=turns) * 2 * math.pi)
+            return self.model.loss(y_turned, valid[idx], self.context(y_turned[..., : self.obs_len]))
 
         return fit(self.model, loss_fn, steps, lr=lr, progress=progress, desc=self.method)
 

@@ -43,6 +43,19 @@ def from_frame(y: Tensor, anchor: Tensor, anchor_index: int, frame: str, scale: 
     return anchor[..., None] + forward - forward[..., anchor_index : anchor_index + 1]
 
 
+def rotate_plane(y: Tensor, angle: Tensor) -> Tensor:
+    """Rotate the first two coordinates of ``(B, C, T)`` by ``angle`` ``(B,)`` radians; others stay.
+
+    Both frames are linear in the physical coordinates (relative to the anchor, or steps), so
+    rotating in the model frame equals rotating the physical window about its anchor.
+    """
+    cos, sin = angle.cos()[:, None], angle.sin()[:, None]
+    out = y.clone()
+    out[:, 0] = cos * y[:, 0] - sin * y[:, 1]
+    out[:, 1] = sin * y[:, 0] + cos * y[:, 1]
+    return out
+
+
 def frame_scale(x: Tensor, anchor_index: int, frame: str) -> float:
     """Dataset-level scale: the RMS of the frame's raw values over ``x`` ``(N, C, T)``."""
     y, valid = to_frame(x, anchor_index, frame, 1.0)

@@ -65,6 +65,11 @@ def add_common_args(p: argparse.ArgumentParser, default_steps: int = 3000) -> No
         "--residual", action="store_true", help="sfm adds its learned correction to the synthesis (residual)"
     )
     p.add_argument(
+        "--rotate",
+        action="store_true",
+        help="sfm and dense train on windows turned by random angles in the x-y plane (augmentation)",
+    )
+    p.add_argument(
         "--guidance", type=float, nargs="+", default=[1.0, 1.5], help="guidance scales, one picked on val"
     )
     p.add_argument("--val-windows", type=int, default=256, help="validation windows for picking guidance")
@@ -106,7 +111,10 @@ def settings(args: argparse.Namespace) -> dict:
             sfm[flag] = True
     steps = args.steps if args.steps is not None else steps
     batch = min(args.batch_size, 16) if args.smoke else args.batch_size
-    return {"steps": steps, "batch_size": batch, "lr": args.lr, "frame": args.frame, "net": net, "sfm": sfm}
+    cfg = {"steps": steps, "batch_size": batch, "lr": args.lr, "frame": args.frame, "net": net, "sfm": sfm}
+    if args.rotate:  # only when asked, as above
+        cfg["rotate"] = True
+    return cfg
 
 
 # --------------------------------------------------------------------------------------------- data
@@ -254,7 +262,13 @@ def evaluate_method(
         forecaster = build(method, channels, obs, length - obs, cfg, frame, **overrides)
         start = time.perf_counter()
         history = forecaster.fit(
-            train, cfg["steps"], cfg["batch_size"], cfg["lr"], args.seed, progress=progress
+            train,
+            cfg["steps"],
+            cfg["batch_size"],
+            cfg["lr"],
+            args.seed,
+            progress=progress,
+            rotate=cfg.get("rotate", False),
         )
         row["train_s"] = time.perf_counter() - start
         row["first_loss"], row["final_loss"] = history[0]["loss"], history[-1]["loss"]

@@ -10,6 +10,7 @@ from lerobot_sfm.forecast import constant_velocity
 from lerobot_sfm.frames import (
     frame_scale,
     from_frame,
+    rotate_plane,
     from_start_displacements,
     start_displacement_scales,
     to_frame,
@@ -64,6 +65,19 @@ def test_frames_round_trip(frame):
     back = from_frame(y, x[..., 7], 7, frame, scale)
     torch.testing.assert_close(back, x, rtol=1e-5, atol=1e-4)
     assert valid[:, 0].all() == (frame == "position")
+
+
+@pytest.mark.parametrize("frame", ["position", "displacement"])
+def test_rotating_the_model_frame_turns_the_physical_window_about_its_anchor(frame):
+    x = torch.randn(3, 3, 20).cumsum(-1)
+    angle = torch.tensor([0.0, math.pi / 2, 2.0])
+    y, _ = to_frame(x, 7, frame, 2.0)
+    turned = from_frame(rotate_plane(y, angle), x[..., 7], 7, frame, 2.0)
+    rel = x - x[..., 7:8]
+    c, s = angle.cos()[:, None], angle.sin()[:, None]
+    expected = torch.stack([c * rel[:, 0] - s * rel[:, 1], s * rel[:, 0] + c * rel[:, 1], rel[:, 2]], 1)
+    torch.testing.assert_close(turned, expected + x[..., 7:8], rtol=1e-5, atol=1e-4)
+    torch.testing.assert_close(turned[1, 0] - x[1, 0, 7], -(x[1, 1] - x[1, 1, 7]))  # a quarter turn: x' = -y
 
 
 def test_start_displacements_round_trip_padded_trajectories_with_a_scale_each():
