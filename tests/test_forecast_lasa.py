@@ -76,21 +76,22 @@ def test_bad_windows_raise_value_errors(lasa_windows):
         f.predict(train[:2, :, :8])
 
 
-
 def test_rotation_augmentation_trains_on_turned_windows_with_their_own_context(lasa_windows, monkeypatch):
     train, _ = lasa_windows
-    seen = {}
-    for rotate in (False, True):
+
+    def training_batches(rotate: bool) -> list[tuple]:
         f = Forecaster(2, 8, 12, num_atoms=8, max_atom_len=4, dim=16, depth=1)
-        batches = []
-        loss = f.model.loss
+        batches, loss = [], f.model.loss
         monkeypatch.setattr(f.model, "loss", lambda y, v, c: batches.append((y, c)) or loss(y, v, c))
         f.fit(train, steps=2, batch_size=8, progress=False, rotate=rotate)
-        seen[rotate] = batches
-    for (y, c), (y_turned, c_turned) in zip(seen[False], seen[True], strict=True):
+        return batches
+
+    seen = {rotate: training_batches(rotate) for rotate in (False, True)}
+    for (y, _), (y_turned, c_turned) in zip(seen[False], seen[True], strict=True):
         # the same windows (same draws), each turned: step lengths kept, headings changed
         torch.testing.assert_close(y_turned.norm(dim=1), y.norm(dim=1))
         assert not torch.allclose(y_turned, y)
-        torch.testing.assert_close(c_turned, f.context(y_turned[..., :8]))  # the context is the turned prefix
+        prefix = y_turned[..., :8] * (torch.arange(8) > 0)  # displacement step 0 has no predecessor
+        torch.testing.assert_close(c_turned, prefix.flatten(1))  # the context is the turned prefix
     with pytest.raises(ValueError, match="at least 2 coordinates"):
         Forecaster(1, 8, 12).fit(train[:, :1], steps=1, rotate=True)

@@ -10,8 +10,8 @@ from lerobot_sfm.forecast import constant_velocity
 from lerobot_sfm.frames import (
     frame_scale,
     from_frame,
-    rotate_plane,
     from_start_displacements,
+    rotate_plane,
     start_displacement_scales,
     to_frame,
     to_start_displacements,
