@@ -48,6 +48,7 @@ from dataclasses import fields
 from pathlib import Path
 
 import torch
+from bench_args import add_model_args, add_run_args
 
 from lerobot_sfm import viz
 from lerobot_sfm.data.windows import make_windows, split_tracks
@@ -258,28 +259,19 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--obs", type=int, default=8, help="observed steps per window")
     parser.add_argument("--pred", type=int, default=12, help="predicted steps per window")
     parser.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS))
-    parser.add_argument("--steps", type=int, help="training steps per model (default 2000; --smoke 3)")
-    parser.add_argument("--batch-size", type=int, default=64)
-    parser.add_argument("--lr", type=float, default=1e-3)
+    add_model_args(parser, batch_size=64)
     parser.add_argument("--frame", choices=["position", "displacement"], default="displacement")
-    parser.add_argument("--num-atoms", dest="num_atoms", type=int)
-    parser.add_argument("--max-atom-len", dest="max_atom_len", type=int)
-    parser.add_argument("--dim", type=int)
-    parser.add_argument("--depth", type=int)
     parser.add_argument("--samples", type=int, default=20, help="K of best-of-K")
     parser.add_argument(
         "--guidance", type=float, nargs="+", help="guidance scales tried on validation (1 1.5)"
     )
-    parser.add_argument("--seed", type=int, default=0, help="episode split and training seed")
-    parser.add_argument("--threads", type=int, default=1, help="torch threads")
-    parser.add_argument(
-        "--out", type=Path, required=True, help="folder for results.json, results.md, forecasts.png"
+    add_run_args(
+        parser,
+        outputs="results.json, results.md, forecasts.png",
+        saved="forecasts.npz",
+        smoke="tiny models, 3 steps: checks the pipeline only",
+        seed="episode split and training seed",
     )
-    parser.add_argument(
-        "--save-forecasts", action="store_true", help="also write forecasts.npz (sfm plot draws it)"
-    )
-    parser.add_argument("--smoke", action="store_true", help="tiny models, 3 steps: checks the pipeline only")
-    parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     args.steps = args.steps or (3 if args.smoke else 2000)

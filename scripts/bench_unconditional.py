@@ -42,6 +42,7 @@ import time
 from pathlib import Path
 
 import torch
+from bench_args import add_model_args, add_run_args
 from torch import Tensor
 
 from lerobot_sfm import viz
@@ -227,27 +228,17 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument(
         "--frames", nargs="+", choices=FRAMES, default=list(FRAMES), help="each method is trained in each"
     )
-    parser.add_argument("--steps", type=int, help="training steps per model (default 2000; --smoke 3)")
-    parser.add_argument("--batch-size", type=int, default=32)
-    parser.add_argument("--lr", type=float, default=1e-3)
-    parser.add_argument("--num-atoms", dest="num_atoms", type=int)
-    parser.add_argument("--max-atom-len", dest="max_atom_len", type=int)
-    parser.add_argument("--dim", type=int)
-    parser.add_argument("--depth", type=int)
+    add_model_args(parser, batch_size=32)
     parser.add_argument("--bins", type=int, default=16, help="histogram bins per axis")
     parser.add_argument(
         "--draws", type=int, help="independent generations per fraction (default 5; --smoke 2)"
     )
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--threads", type=int, default=1, help="torch threads")
-    parser.add_argument(
-        "--out", type=Path, required=True, help="folder for results.json, results.md, generated.png"
+    add_run_args(
+        parser,
+        outputs="results.json, results.md, generated.png",
+        saved="generated.npz",
+        smoke="3 LASA shapes, tiny models, 3 steps",
     )
-    parser.add_argument(
-        "--save-forecasts", action="store_true", help="also write generated.npz (sfm plot draws it)"
-    )
-    parser.add_argument("--smoke", action="store_true", help="3 LASA shapes, tiny models, 3 steps")
-    parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     args.steps = args.steps or (3 if args.smoke else 2000)

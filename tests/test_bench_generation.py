@@ -27,7 +27,11 @@ def script(name: str):
     """A benchmark script as a module, to run its ``main`` in this process (no interpreter start)."""
     spec = importlib.util.spec_from_file_location(name, REPO / "scripts" / f"{name}.py")
     module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    sys.path.insert(0, str(REPO / "scripts"))  # for its sibling imports, as when run as a script
+    try:
+        spec.loader.exec_module(module)
+    finally:
+        sys.path.pop(0)
     return module
 
 

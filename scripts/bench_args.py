@@ -1,0 +1,31 @@
+"""Command-line options that the B4 and B5 scripts share (B2, B3 and B6 share ``bench_eth_ucy``'s)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def add_model_args(parser: argparse.ArgumentParser, batch_size: int) -> None:
+    """Training length and the sizes of sfm and dense (unset: the script's preset)."""
+    parser.add_argument("--steps", type=int, help="training steps per model (default 2000; --smoke 3)")
+    parser.add_argument("--batch-size", type=int, default=batch_size)
+    parser.add_argument("--lr", type=float, default=1e-3)
+    parser.add_argument("--num-atoms", dest="num_atoms", type=int)
+    parser.add_argument("--max-atom-len", dest="max_atom_len", type=int)
+    parser.add_argument("--dim", type=int)
+    parser.add_argument("--depth", type=int)
+
+
+def add_run_args(
+    parser: argparse.ArgumentParser, outputs: str, saved: str, smoke: str, seed: str | None = None
+) -> None:
+    """Seed, threads, the output folder (holding ``outputs``), ``--save-forecasts`` (writes ``saved``)."""
+    parser.add_argument("--seed", type=int, default=0, help=seed)
+    parser.add_argument("--threads", type=int, default=1, help="torch threads")
+    parser.add_argument("--out", type=Path, required=True, help=f"folder for {outputs}")
+    parser.add_argument(
+        "--save-forecasts", action="store_true", help=f"also write {saved} (sfm plot draws it)"
+    )
+    parser.add_argument("--smoke", action="store_true", help=smoke)
+    parser.add_argument("--no-progress", action="store_true")
