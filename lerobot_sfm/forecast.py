@@ -12,7 +12,8 @@ so the benchmarks compare the two on equal terms.
 from __future__ import annotations
 
 import math
-from dataclasses import fields
+from dataclasses import asdict, fields
+from pathlib import Path
 
 import torch
 from torch import Tensor
@@ -183,6 +184,59 @@ class Forecaster:
         anchor = observed[..., -1][:, None].expand(-1, num_samples, -1)
         path = from_frame(gen, anchor, self.anchor_index, self.frame, self.scale)
         return path[..., self.obs_len :]
+
+    def save(self, path: str | Path, **extra: object) -> None:
+        """Write the fitted forecaster (method, split, frame, scale, config, weights) to one file.
+
+        ``extra`` (plain Python values) is stored beside it and comes back from :meth:`load`.
+        """
+        if self.scale is None:
+            raise ValueError("the forecaster is not fitted: call fit() before save()")
+        config = asdict(self.config)
+        for key in ("channels", "length", "cond_dim"):  # the constructor derives these
+            config.pop(key)
+        blob = {
+            "format": "lerobot_sfm.Forecaster/1",
+            "channels": self.config.channels,
+            "obs_len": self.obs_len,
+            "pred_len": self.pred_len,
+            "frame": self.frame,
+            "scale": self.scale,
+            "method": self.method,
+            "config": config,
+            "state": self.model.state_dict(),
+            "extra": extra,
+        }
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + ".tmp")
+        torch.save(blob, tmp)
+        tmp.replace(path)  # a killed run never leaves a half-written file under the real name
+
+    @classmethod
+    def load(cls, path: str | Path) -> tuple[Forecaster, dict]:
+        """A forecaster written by :meth:`save`, ready to predict, and the ``extra`` saved with it."""
+        try:
+            blob = torch.load(path, map_location="cpu", weights_only=True)
+            if blob.get("format") != "lerobot_sfm.Forecaster/1":
+                raise KeyError("format")
+            f = cls(
+                blob["channels"],
+                blob["obs_len"],
+                blob["pred_len"],
+                frame=blob["frame"],
+                scale=blob["scale"],
+                method=blob["method"],
+                **blob["config"],
+            )
+            f.model.load_state_dict(blob["state"])
+        except Exception as err:
+            raise ValueError(
+                f"{path} is not a readable saved Forecaster ({type(err).__name__}: {err}); "
+                "it may be truncated or from another program: fit the model again and save it"
+            ) from err
+        f.model.eval()
+        return f, blob["extra"]
 
     @torch.no_grad()
     def reconstruct(self, windows: Tensor) -> tuple[Tensor, Tensor]:

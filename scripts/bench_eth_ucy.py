@@ -13,7 +13,9 @@ over the samples is taken separately for ADE and FDE. Methods, in the same run o
 constant velocity (deterministic), sfm (``Forecaster(method="sfm")``) and the dense flow-matching
 ablation (``Forecaster(method="dense")``, the same flow network on coordinates, no primitives); sfm
 and dense share the network sizes, frame, steps and seed. Writes ``results.json`` and ``results.md``
-under ``--out`` and prints the table. Evaluation runs in chunks of ``--eval-batch`` windows (UNIV).
+under ``--out`` and prints the table, and keeps every fitted model in ``<out>/models`` (re-scored,
+not retrained, by a ``--reuse`` run that changes only the sampling: ``--guidance``, ``--temperature``,
+``--samples``). Evaluation runs in chunks of ``--eval-batch`` windows (UNIV).
 
 The helpers below are shared with ``bench_3d.py`` and ``bench_ablations.py`` (same folder).
 """
@@ -72,6 +74,13 @@ def add_common_args(p: argparse.ArgumentParser, default_steps: int = 3000) -> No
     p.add_argument(
         "--guidance", type=float, nargs="+", default=[1.0, 1.5], help="guidance scales, one picked on val"
     )
+    p.add_argument(
+        "--temperature",
+        type=float,
+        nargs="+",
+        default=[1.0],
+        help="source-noise std scales (sample_temperature), picked on val together with the guidance",
+    )
     p.add_argument("--val-windows", type=int, default=256, help="validation windows for picking guidance")
     p.add_argument("--eval-batch", type=int, default=256, help="windows per sampling chunk")
     p.add_argument("--seed", type=int, default=0)
@@ -80,7 +89,8 @@ def add_common_args(p: argparse.ArgumentParser, default_steps: int = 3000) -> No
     p.add_argument(
         "--reuse",
         action="store_true",
-        help="keep rows already in <out>/rows made with the same settings (resume; split scenes over processes)",
+        help="keep rows already in <out>/rows made with the same settings (resume; split scenes over "
+        "processes); where only the sampling options differ, re-score the model saved in <out>/models",
     )
     p.set_defaults(default_steps=default_steps)
 
@@ -149,6 +159,7 @@ def best_of(
     guidance: float = 1.0,
     progress: bool = False,
     desc: str = "eval",
+    temperature: float = 1.0,
 ) -> tuple[Tensor, Tensor]:
     """Per-window minADE and minFDE ``(W,)`` over ``samples`` forecasts; ``None`` is constant velocity.
 
@@ -162,7 +173,7 @@ def best_of(
     torch.manual_seed(seed)
     ades, fdes = [], []
     for i in tqdm(range(0, len(windows), chunk), desc=desc, disable=not progress, dynamic_ncols=True):
-        s = forecaster.predict(observed[i : i + chunk], samples, guidance=guidance)
+        s = forecaster.predict(observed[i : i + chunk], samples, guidance=guidance, temperature=temperature)
         ades.append(min_ade(s, future[i : i + chunk]))
         fdes.append(min_fde(s, future[i : i + chunk]))
     return torch.cat(ades), torch.cat(fdes)
@@ -189,11 +200,15 @@ def run_method(
     """
     label = label or method
     made_by = row_settings(args, cfg, method, frame, overrides, train, val, test)
-    path = args.out / "rows" / f"{group}__{label}.json".replace("/", "_").replace(" ", "_")
+    stem = f"{group}__{label}".replace("/", "_").replace(" ", "_")
+    path = args.out / "rows" / f"{stem}.json"
     if args.reuse and path.exists():
         saved = json.loads(path.read_text())
         saved["settings"] = method_settings(saved["settings"])  # rows saved with the whole cfg compare too
-        if saved["settings"] != made_by:
+        if saved["settings"] == made_by:
+            print(f"[{group}] {label}: reused {path}", flush=True)
+            return saved["row"]
+        if training_settings(saved["settings"]) != training_settings(made_by):
             changed = sorted(
                 k
                 for k in made_by.keys() | saved["settings"].keys()
@@ -203,9 +218,21 @@ def run_method(
                 f"{path} was made with other settings ({', '.join(changed)} differ): run without "
                 "--reuse to recompute it, or write to another --out"
             )
-        print(f"[{group}] {label}: reused {path}", flush=True)
-        return saved["row"]
-    row = evaluate_method(method, train, val, test, obs, args, cfg, label, frame, **overrides)
+        # only the sampling differs: evaluate again, from the saved model where there is one
+    model_path = args.out / "models" / f"{stem}.pt"
+    row = evaluate_method(
+        method,
+        train,
+        val,
+        test,
+        obs,
+        args,
+        cfg,
+        label,
+        frame,
+        saved_model=(model_path, training_settings(made_by)),
+        **overrides,
+    )
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps({"settings": made_by, "row": row}, indent=2) + "\n")
     return row
@@ -227,7 +254,17 @@ def row_settings(
             for k in ("smoke", "samples", "guidance", "val_windows", "seed", "eval_batch")
         },
     }
+    if args.temperature != [1.0]:  # only when asked: rows saved before the option existed stay reusable
+        made_by["temperature"] = args.temperature
     return method_settings(json.loads(json.dumps(made_by)))
+
+
+SAMPLING_SETTINGS = ("samples", "guidance", "val_windows", "eval_batch", "temperature")
+
+
+def training_settings(made_by: dict) -> dict:
+    """What the trained model depends on: ``made_by`` without the sampling and scoring options."""
+    return {k: v for k, v in made_by.items() if k not in SAMPLING_SETTINGS}
 
 
 def method_settings(made_by: dict) -> dict:
@@ -248,9 +285,15 @@ def evaluate_method(
     cfg: dict,
     label: str,
     frame: str | None = None,
+    saved_model: tuple[Path, dict] | None = None,
     **overrides,
 ) -> dict:
-    """One row, computed: fit, pick guidance on ``val``, best-of-K on ``test`` (constant velocity: no fit)."""
+    """One row, computed: fit, pick guidance (and temperature) on ``val``, best-of-K on ``test``.
+
+    Constant velocity fits nothing. ``saved_model`` is ``(path, training settings)``: the fitted
+    model is saved there with its settings, and under ``--reuse`` a model saved with the same
+    settings is loaded instead of trained again (so other sampling options cost no training).
+    """
     progress = not args.no_progress
     row: dict = {"method": label, "test_windows": len(test)}
     if method == "constant velocity":
@@ -258,40 +301,81 @@ def evaluate_method(
         a, f = best_of(None, test, obs, 1, args.eval_batch, args.seed)
         row.update(train_s=0.0, eval_s=time.perf_counter() - start, guidance=None, samples=1)
     else:
-        channels, length = train.shape[1], train.shape[2]
-        forecaster = build(method, channels, obs, length - obs, cfg, frame, **overrides)
-        start = time.perf_counter()
-        history = forecaster.fit(
-            train,
-            cfg["steps"],
-            cfg["batch_size"],
-            cfg["lr"],
-            args.seed,
-            progress=progress,
-            rotate=cfg.get("rotate", False),
-        )
-        row["train_s"] = time.perf_counter() - start
-        row["first_loss"], row["final_loss"] = history[0]["loss"], history[-1]["loss"]
-        grid = list(dict.fromkeys(args.guidance))
+        forecaster, fitted = load_fitted(saved_model) if args.reuse else (None, {})
+        if forecaster is None:
+            channels, length = train.shape[1], train.shape[2]
+            forecaster = build(method, channels, obs, length - obs, cfg, frame, **overrides)
+            start = time.perf_counter()
+            history = forecaster.fit(
+                train,
+                cfg["steps"],
+                cfg["batch_size"],
+                cfg["lr"],
+                args.seed,
+                progress=progress,
+                rotate=cfg.get("rotate", False),
+            )
+            fitted = {
+                "train_s": time.perf_counter() - start,
+                "first_loss": history[0]["loss"],
+                "final_loss": history[-1]["loss"],
+            }
+            if saved_model is not None:
+                forecaster.save(saved_model[0], training=saved_model[1], **fitted)
+        else:
+            print(f"[{label}] re-scoring the model saved in {saved_model[0]}", flush=True)
+        row.update(fitted)
+        temperatures = list(dict.fromkeys(args.temperature))
+        grid = [(g, t) for t in temperatures for g in dict.fromkeys(args.guidance)]
+
+        def name(g: float, t: float) -> str | float:  # guidance alone while the temperature stays 1
+            return g if temperatures == [1.0] else f"guidance {g}, temperature {t}"
+
         if len(grid) > 1 and len(val):
             score = {
-                g: float(
-                    best_of(forecaster, val, obs, args.samples, args.eval_batch, args.seed + 7, g)[0].mean()
+                name(g, t): float(
+                    best_of(
+                        forecaster, val, obs, args.samples, args.eval_batch, args.seed + 7, g, temperature=t
+                    )[0].mean()
                 )
-                for g in grid
+                for g, t in grid
             }
-            guidance = min(grid, key=score.get)
+            guidance, temperature = min(grid, key=lambda gt: score[name(*gt)])
             row["val_min_ade"] = score
         else:
-            guidance = grid[0]
+            guidance, temperature = grid[0]
         start = time.perf_counter()
         a, f = best_of(
-            forecaster, test, obs, args.samples, args.eval_batch, args.seed + 7, guidance, progress, label
+            forecaster,
+            test,
+            obs,
+            args.samples,
+            args.eval_batch,
+            args.seed + 7,
+            guidance,
+            progress,
+            label,
+            temperature=temperature,
         )
-        row.update(eval_s=time.perf_counter() - start, guidance=guidance, samples=args.samples)
+        row.update(
+            eval_s=time.perf_counter() - start,
+            guidance=guidance,
+            temperature=temperature,
+            samples=args.samples,
+        )
     row.update(ade=float(a.mean()), fde=float(f.mean()))
     row["fde_ade"] = fde_ade_ratio(row["fde"], row["ade"])
     return row
+
+
+def load_fitted(saved_model: tuple[Path, dict] | None) -> tuple[Forecaster | None, dict]:
+    """The model saved at ``saved_model[0]`` and its training record, if its settings match; else None."""
+    if saved_model is None or not saved_model[0].exists():
+        return None, {}
+    forecaster, extra = Forecaster.load(saved_model[0])
+    if extra.get("training") != saved_model[1]:
+        return None, {}
+    return forecaster, {k: extra[k] for k in ("train_s", "first_loss", "final_loss")}
 
 
 # --------------------------------------------------------------------------------------------- output

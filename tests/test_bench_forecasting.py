@@ -281,6 +281,30 @@ def test_bench_rows_are_reused_across_processes_and_only_with_the_same_settings(
     assert proc.returncode != 0 and "cfg differ" in proc.stderr
 
 
+def test_bench_rescores_saved_models_when_only_the_sampling_changes(shared_data, tmp_path):
+    """Another temperature grid re-scores the models saved by the first run: no training again."""
+    out, args = tmp_path / "b2", ["--root", str(shared_data / "eth_ucy"), "--scenes", "eth", "--reuse"]
+    first, _ = run_script("bench_eth_ucy.py", out, *args)
+    assert sorted(p.name for p in (out / "models").glob("*.pt")) == ["eth__dense.pt", "eth__sfm.pt"]
+    printed = []
+    second, _ = run_script("bench_eth_ucy.py", out, *args, "--temperature", "1.0", "1.5", stdout=printed)
+    assert printed[0].count("re-scoring the model saved in") == 2
+    before = {r["method"]: r for r in first["results"]}
+    for row in second["results"]:
+        if row["method"] == "constant velocity":
+            continue
+        assert row["train_s"] == before[row["method"]]["train_s"]  # the saved fit, not a new one
+        assert set(row["val_min_ade"]) == {
+            f"guidance {g}, temperature {t}" for g in (1.0, 1.5) for t in (1.0, 1.5)
+        }
+        assert row["temperature"] in (1.0, 1.5)
+    # a saved model whose training settings differ is never used: another seed trains again
+    (out / "rows" / "eth__sfm.json").unlink()  # no row to compare: only the model's own record decides
+    printed = []
+    run_script("bench_eth_ucy.py", out, *args, "--methods", "sfm", "--seed", "1", stdout=printed)
+    assert "re-scoring" not in printed[0]
+
+
 @pytest.fixture(scope="module")
 def euroc_work(tmp_path_factory) -> Path:
     """One EuRoC conversion shared by the B3 and B6 smoke runs."""

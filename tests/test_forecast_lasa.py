@@ -95,3 +95,26 @@ def test_rotation_augmentation_trains_on_turned_windows_with_their_own_context(l
         torch.testing.assert_close(c_turned, prefix.flatten(1))  # the context is the turned prefix
     with pytest.raises(ValueError, match="at least 2 coordinates"):
         Forecaster(1, 8, 12).fit(train[:, :1], steps=1, rotate=True)
+
+
+@pytest.mark.parametrize("method", ["sfm", "dense"])
+def test_saved_forecaster_loads_back_with_the_same_forecasts(lasa_windows, tmp_path, method):
+    train, test = lasa_windows
+    sizes = dict(num_atoms=8, max_atom_len=4) if method == "sfm" else {}
+    f = Forecaster(2, 8, 12, frame="position", method=method, dim=16, depth=1, **sizes)
+    with pytest.raises(ValueError, match="not fitted"):
+        f.save(tmp_path / "early.pt")
+    f.fit(train[:64], steps=3, batch_size=8, progress=False)
+    f.save(tmp_path / "f.pt", note={"steps": 3})
+    g, extra = Forecaster.load(tmp_path / "f.pt")
+    assert extra == {"note": {"steps": 3}} and (g.method, g.frame, g.scale) == (method, "position", f.scale)
+    assert g.config == f.config
+    forecasts = []
+    for model in (f, g):
+        torch.manual_seed(3)
+        forecasts.append(model.predict(test[:4, :, :8], 2))
+    assert torch.equal(*forecasts)
+    data = (tmp_path / "f.pt").read_bytes()
+    (tmp_path / "cut.pt").write_bytes(data[: len(data) // 2])
+    with pytest.raises(ValueError, match="truncated"):
+        Forecaster.load(tmp_path / "cut.pt")
