@@ -26,7 +26,9 @@ for dense the output, are masked to it; the synthesis is cropped to it), with th
 JSD is measured between all ``N`` real trajectories and each generated set, averaged over
 ``--draws`` independent draws (and their std). The row ``real subsample`` draws ``n`` real
 trajectories instead: the JSD that the finite sample size alone gives (a floor, and an optimistic
-one: the subsample is part of the reference set).
+one: the subsample is part of the reference set). Each sfm model also gets a row ``<name>,
+reconstructions``: the same real subsets, each trajectory replaced by the dictionary side's account
+of it (encoder placements, composed): what a perfect placement flow would reach with those atoms.
 
 Writes ``results.json``, ``results.md`` and ``generated.png`` (real vs generated at the largest
 fraction) under ``--out``; ``--save-forecasts`` also writes ``generated.npz`` (format in
@@ -194,6 +196,20 @@ def generate(model, lengths: Tensor, frame: Frame) -> list[Tensor]:
     return [x[i, :, : int(n)].clone() for i, n in enumerate(lengths.tolist())]
 
 
+@torch.no_grad()
+def reconstruct(model: SFMModel, x: Tensor, valid: Tensor, frame: Frame) -> list[Tensor]:
+    """The dictionary side's account of the real trajectories: placements inferred by the encoder,
+    composed (plus the residual correction where there is one), cropped, back in physical units.
+
+    JSD of these against the data is what a perfect placement flow would reach with this dictionary,
+    so it splits sfm's gap into the atoms' share and the flow's.
+    """
+    model.eval()
+    y_hat = model.decode(model.infer_placement(frame.to_model(x, valid), valid, sample=False))
+    back = frame.to_physical(y_hat)
+    return [back[i, :, : int(n)].clone() for i, n in enumerate(valid.sum(-1).tolist())]
+
+
 def table(rows: list[dict], fractions: list[float], counts: list[int], draws: int) -> str:
     head = " | ".join(f"JSD @ {f:.0%} (n={n})" for f, n in zip(fractions, counts, strict=True))
     first_sfm = next((r for r in rows if r["method"].startswith("sfm")), None)
@@ -267,16 +283,20 @@ def main(argv: list[str] | None = None) -> dict:
         g = torch.Generator().manual_seed(args.seed + 1000 * draw + n)
         return lengths[torch.randint(n_real, (n,), generator=g)]  # the empirical length distribution
 
-    rows, shown, models = [], {}, {}
-    subsample = {"method": "real subsample", "jsd": {}, "jsd_std": {}, "train_s": None}
-    for f, n in zip(FRACTIONS, counts, strict=True):
-        vals = []
-        for d in range(args.draws):
-            g = torch.Generator().manual_seed(args.seed + 1000 * d + n)
-            vals.append(
-                histogram_jsd(real, [real[i] for i in torch.randperm(n_real, generator=g)[:n]], args.bins)
-            )
-        subsample["jsd"][str(f)], subsample["jsd_std"][str(f)] = _mean_std(vals)
+    def subsample_row(name: str, trajectories: list[Tensor]) -> dict:
+        """JSD of random subsets of ``trajectories`` (one per real trajectory) of each fraction's size."""
+        row = {"method": name, "jsd": {}, "jsd_std": {}, "train_s": None}
+        for f, n in zip(FRACTIONS, counts, strict=True):
+            vals = []
+            for d in range(args.draws):
+                g = torch.Generator().manual_seed(args.seed + 1000 * d + n)  # the same subsets for every set
+                picked = [trajectories[i] for i in torch.randperm(n_real, generator=g)[:n]]
+                vals.append(histogram_jsd(real, picked, args.bins))
+            row["jsd"][str(f)], row["jsd_std"][str(f)] = _mean_std(vals)
+        return row
+
+    rows, shown, models, reconstructions = [], {}, {}, []
+    subsample = subsample_row("real subsample", real)
     for method, frame in [(m, frames[f]) for m in args.methods for f in args.frames]:
         name = f"{method} ({frame.name})"
         torch.manual_seed(args.seed)  # the initial weights too: the same command gives the same numbers
@@ -295,7 +315,11 @@ def main(argv: list[str] | None = None) -> dict:
             row["jsd"][str(f)], row["jsd_std"][str(f)] = _mean_std(vals)
         rows.append(row)
         print(f"[{name}] {json.dumps({k: v for k, v in row.items() if k != 'method'})}", flush=True)
-    rows.append(subsample)
+        if isinstance(model, SFMModel):
+            reconstructions.append(
+                subsample_row(f"{name}, reconstructions", reconstruct(model, x, valid, frame))
+            )
+    rows += [*reconstructions, subsample]
     for r in rows:
         if not all(math.isfinite(v) for v in r["jsd"].values()):
             raise SystemExit(f"{r['method']}: non-finite JSD {r['jsd']}")

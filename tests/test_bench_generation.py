@@ -100,7 +100,9 @@ def test_b5_smoke_lasa_jsd_at_three_fractions(tmp_path):
     assert p["benchmark"] == "B5" and p["fractions"] == [0.05, 0.1, 0.2] and p["trajectories"] == 21
     rows = {r["method"]: r for r in result["results"]}
     methods = [f"{m} ({f})" for m in ("sfm", "dense") for f in ("displacement", "absolute")]
-    assert set(rows) == {*methods, "real subsample"}
+    recons = [f"sfm ({f}), reconstructions" for f in ("displacement", "absolute")]
+    assert set(rows) == {*methods, *recons, "real subsample"}
+    assert all(rows[r]["train_s"] is None for r in recons)  # no model of their own
     for r in rows.values():
         assert set(r["jsd"]) == {"0.05", "0.1", "0.2"}
         assert all(0.0 <= v <= math.log(2) + 1e-9 for v in r["jsd"].values()), r
