@@ -192,7 +192,11 @@ def generate(model, lengths: Tensor, frame: Frame) -> list[Tensor]:
     """Unconditional trajectories of the given lengths, cropped and back in physical units."""
     model.eval()
     y = model.generate(None, len(lengths), batch_size=1, valid_len=lengths.float())[0]  # (n, C, L)
-    x = frame.to_physical(y)
+    return crop(frame.to_physical(y), lengths)
+
+
+def crop(x: Tensor, lengths: Tensor) -> list[Tensor]:
+    """``(N, C, L)`` to one ``(C, length)`` trajectory per row."""
     return [x[i, :, : int(n)].clone() for i, n in enumerate(lengths.tolist())]
 
 
@@ -206,8 +210,7 @@ def reconstruct(model: SFMModel, x: Tensor, valid: Tensor, frame: Frame) -> list
     """
     model.eval()
     y_hat = model.decode(model.infer_placement(frame.to_model(x, valid), valid, sample=False))
-    back = frame.to_physical(y_hat)
-    return [back[i, :, : int(n)].clone() for i, n in enumerate(valid.sum(-1).tolist())]
+    return crop(frame.to_physical(y_hat), valid.sum(-1))
 
 
 def table(rows: list[dict], fractions: list[float], counts: list[int], draws: int) -> str:
