@@ -304,6 +304,7 @@ def evaluate_method(
         forecaster, fitted = load_fitted(saved_model) if args.reuse else (None, {})
         if forecaster is None:
             channels, length = train.shape[1], train.shape[2]
+            torch.manual_seed(args.seed)  # initial weights too: a row must not depend on the rows before it
             forecaster = build(method, channels, obs, length - obs, cfg, frame, **overrides)
             start = time.perf_counter()
             history = forecaster.fit(

@@ -281,6 +281,20 @@ def test_bench_rows_are_reused_across_processes_and_only_with_the_same_settings(
     assert proc.returncode != 0 and "cfg differ" in proc.stderr
 
 
+def test_bench_row_does_not_depend_on_the_rows_computed_before_it(shared_data, tmp_path):
+    """HOTEL's sfm row is the same after ETH's sfm was trained in the same process as alone."""
+    root = ["--root", str(shared_data / "eth_ucy"), "--methods", "sfm"]
+    after, _ = run_script("bench_eth_ucy.py", tmp_path / "both", *root, "--scenes", "eth", "hotel")
+    alone, _ = run_script("bench_eth_ucy.py", tmp_path / "alone", *root, "--scenes", "hotel")
+    (row_after,) = [r for r in after["results"] if r["scene"] == "hotel"]
+    (row_alone,) = alone["results"]
+    assert (row_after["ade"], row_after["fde"], row_after["first_loss"]) == (
+        row_alone["ade"],
+        row_alone["fde"],
+        row_alone["first_loss"],
+    )
+
+
 def test_bench_rescores_saved_models_when_only_the_sampling_changes(shared_data, tmp_path):
     """Another temperature grid re-scores the models saved by the first run: no training again."""
     out, args = tmp_path / "b2", ["--root", str(shared_data / "eth_ucy"), "--scenes", "eth", "--reuse"]
