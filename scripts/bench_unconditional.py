@@ -17,7 +17,8 @@ each with its own RMS scale; ``lerobot_sfm.frames.to_start_displacements``): the
 translation-invariant pieces of motion, and a step no event covers stands still instead of jumping
 to the origin. The methods, sfm (``SFMModel``; ``sfm-time-tokens`` adds one flow token per time
 step beside the atom tokens, ``SFMModelConfig.time_tokens``; ``sfm-residual`` adds the learned
-correction on top of the synthesis, ``SFMModelConfig.residual``) and the
+correction on top of the synthesis, ``SFMModelConfig.residual``; ``sfm-detached`` stops the flow's
+gradient at its target, ``SFMModelConfig.detach_target``) and the
 dense ablation (``DenseFlowModel``, the same flow network on coordinates, no primitives), are
 trained on the same data with the same steps, batch and learning rate, then generate ``n =
 round(f * N)`` trajectories for each fraction ``f`` in 5 %, 10 % and 20 % of the dataset's size
@@ -57,7 +58,12 @@ from lerobot_sfm.train import fit
 REPO = Path(__file__).resolve().parents[1]
 FRACTIONS = (0.05, 0.10, 0.20)
 # the sfm variants and the SFMModelConfig options each one sets
-SFM_VARIANTS = {"sfm": {}, "sfm-time-tokens": {"time_tokens": True}, "sfm-residual": {"residual": True}}
+SFM_VARIANTS = {
+    "sfm": {},
+    "sfm-time-tokens": {"time_tokens": True},
+    "sfm-residual": {"residual": True},
+    "sfm-detached": {"detach_target": True},
+}
 METHODS = (*SFM_VARIANTS, "dense")
 FRAMES = ("displacement", "absolute")
 # the LASA demo's sizes: on 100-step LASA trajectories an sfm step takes about 0.4 s on one busy core

@@ -123,6 +123,7 @@ def test_b5_sfm_variants_build_the_options_they_name():
         model = b5.build(method, 2, 20, sizes)
         assert model.config.time_tokens == options.get("time_tokens", False), method
         assert model.config.residual == options.get("residual", False), method
+        assert model.config.detach_target == options.get("detach_target", False), method
         assert (model.residual is not None) == model.config.residual, method
 
 

@@ -82,6 +82,14 @@ def test_config_defaults_and_delta_indices():
     assert PreTrainedConfig.get_choice_class("sfm") is SFMConfig
 
 
+def test_model_options_reach_the_model():
+    """The policy's flow and residual switches are the SFMModel's, not just config fields."""
+    for kw in (dict(), dict(residual=True, detach_target=True, time_tokens=True)):
+        model = make_policy(**kw).model
+        for name in ("residual", "detach_target", "time_tokens"):
+            assert getattr(model.config, name) == kw.get(name, False), name
+
+
 @pytest.mark.parametrize(
     "kw, match",
     [

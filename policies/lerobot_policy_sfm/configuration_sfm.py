@@ -55,6 +55,9 @@ class SFMConfig(PreTrainedConfig):
         residual: add a small learned correction (context-conditioned conv net) to the composed
             chunk, for precision finer than the atoms; the events stay readable in ``last_events``.
             Default False (the chunk is the atoms' columns verbatim).
+        detach_target: stop the flow-matching gradient at its target, the dictionary side's placement
+            (``SFMModelConfig.detach_target``): the atoms and the placement encoder then learn only to
+            account for the actions, not to be easy for the flow to predict. Default False.
         init_atoms_from_data: seed the atoms from segments of the first training batch. Default True.
         init_library: a primitive library (directory or Hub repo id, as ``PrimitiveLibrary.save`` /
             ``push_to_hub`` write it) whose atoms start the dictionary instead of data seeding; its
@@ -107,6 +110,7 @@ class SFMConfig(PreTrainedConfig):
     sample_temperature: float = 1.0
     time_tokens: bool = False
     residual: bool = False
+    detach_target: bool = False
     init_atoms_from_data: bool = True
     init_library: str | None = None
     dataset_repo_id: str | None = None

@@ -90,6 +90,7 @@ class SFMPolicy(PreTrainedPolicy):
                 sampler=config.sampler,
                 time_tokens=config.time_tokens,
                 residual=config.residual,
+                detach_target=config.detach_target,
                 energy=config.energy_weights,
             )
         )
