@@ -28,6 +28,9 @@ class EnergyWeights:
         eta: temporal-contiguity weight inside ``c(e, e')`` (per step of gap or overlap).
         rho: exclusivity weight inside ``c(e, e')`` (per step of overlap).
         tau: smoothness scale of ``w_t = exp(-||x_{t+1} - x_t|| / tau)``, in model units.
+        start: weight of step 0's reconstruction error. In a start-displacement frame (step 0 the
+            start point, every later step a motion) an error there moves every position of the
+            path, so set it to the timeline length there; 1 elsewhere.
     """
 
     sparse: float = 0.01
@@ -36,15 +39,24 @@ class EnergyWeights:
     eta: float = 0.1
     rho: float = 0.1
     tau: float = 0.1
+    start: float = 1.0
 
 
 def _count(valid: Tensor) -> Tensor:
     return valid.to(torch.float32).sum(-1).clamp(min=1)
 
 
-def reconstruction(x: Tensor, x_hat: Tensor, valid: Tensor) -> Tensor:
-    """``Psi_rec = ||x - D(R)||^2`` over valid steps, ``(B,)``."""
-    err = ((x - x_hat) ** 2).sum(1) * valid
+def step_weights(valid: Tensor, start: float = 1.0) -> Tensor:
+    """``(B, L)`` reconstruction weight of every step: 1 where valid, ``start`` at step 0, 0 outside."""
+    w = valid.to(torch.float32)
+    if start != 1.0:
+        w = torch.cat([w[:, :1] * start, w[:, 1:]], 1)
+    return w
+
+
+def reconstruction(x: Tensor, x_hat: Tensor, valid: Tensor, start: float = 1.0) -> Tensor:
+    """``Psi_rec = ||x - D(R)||^2`` over valid steps (step 0 weighted ``start``), ``(B,)``."""
+    err = ((x - x_hat) ** 2).sum(1) * step_weights(valid, start)
     return err.sum(-1) / _count(valid)
 
 
@@ -161,7 +173,7 @@ def legality_energy(
 ) -> tuple[Tensor, dict[str, Tensor]]:
     """``Psi`` per trajectory ``(B,)`` and its terms (each ``(B,)``, unweighted)."""
     terms = {
-        "rec": reconstruction(x, x_hat, valid),
+        "rec": reconstruction(x, x_hat, valid, weights.start),
         "sparse": event_budget(events, valid),
         "prim": primitive_integrity(gate_time, x, valid, weights.tau),
         "geo": geometry(events, effective_atoms, widths, soft_masks, weights.eta, weights.rho)

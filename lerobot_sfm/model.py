@@ -3,7 +3,8 @@
     loss = Psi(R_dec) + ||v(Z_t, t, h) - (R_dec - Z_0)||^2 + beta * Psi(R_flow)
 
 ``R_dec`` is the placement the dictionary side infers for the trajectory (straight-through
-Bernoulli over the placement encoder's logits, or the paper's per-trajectory table), ``R_flow`` the
+Bernoulli over the placement encoder's logits, the paper's per-trajectory table, or the exact
+least-energy tiling by dynamic programming, which has no parameters), ``R_flow`` the
 flow's endpoint estimate. Sampling integrates the flow from noise, thresholds at 0.5 and
 synthesises the trajectory from the dictionary: every step of the output is a step of an atom.
 """
@@ -15,20 +16,25 @@ from dataclasses import asdict, dataclass, field
 import torch
 from torch import Tensor, nn
 
-from .energy import EnergyWeights, legality_energy, reconstruction
+from .energy import EnergyWeights, legality_energy, reconstruction, step_weights
 from .flow import VelocityNet, endpoint, guided, integrate, interpolate
 from .placement import (
     Event,
     PlacementEncoder,
     PlacementTable,
+    best_chain,
     binarize,
+    continuity_costs,
     decompose,
     gate,
     one_per_onset,
     straight_through_bernoulli,
     synthesize,
+    tile,
 )
 from .primitives import PrimitiveDictionary
+
+PLACEMENTS = ("encoder", "table", "tiling")
 
 
 @dataclass
@@ -43,7 +49,10 @@ class SFMModelConfig:
         cond_dim: size of the conditioning features (0: unconditional generation only).
         alpha: steepness of the length masks.
         use_length_mask: False gives every atom length ``K`` (ablation "without mask").
-        placement: ``"encoder"`` (amortized, streams) or ``"table"`` (per-trajectory logits, paper).
+        placement: how the dictionary side infers ``R_dec``: ``"encoder"`` (amortized logits,
+            streams), ``"table"`` (per-trajectory logits, the paper's) or ``"tiling"`` (no
+            parameters: the exact least-energy chain of atoms by dynamic programming,
+            :func:`lerobot_sfm.placement.tile`; the atoms then learn as in k-means).
         num_trajectories: rows of the table when ``placement="table"``.
         encoder_hidden: width of the placement encoder.
         init_rate: starting onset probability per step.
@@ -60,6 +69,9 @@ class SFMModelConfig:
         time_tokens: give the velocity network one token per time step beside the atom tokens
             (:class:`lerobot_sfm.flow.VelocityNet`), so attention sees event order along the
             timeline; measured no better on B3 and B5 (``docs/benchmarks.md``), hence off.
+        continuity: with ``placement="tiling"``, the price per unit of ``||b_e - a_e'||^2`` (an
+            atom's last step to the next one's first) when the flow's endpoint is decoded into the
+            nearest chain of events: 0 takes the nearest chain as it is.
         residual: add a small learned correction to the synthesis (METHOD's precision lever; off
             by default, so that every generated step is an atom's column verbatim).
         energy: weights of the legality energy.
@@ -89,6 +101,7 @@ class SFMModelConfig:
     detach_target: bool = False
     null_weight: float = 0.25
     time_tokens: bool = False
+    continuity: float = 0.0
     residual: bool = False
     energy: EnergyWeights = field(default_factory=EnergyWeights)
 
@@ -108,8 +121,8 @@ class SFMModelConfig:
                 f"the timeline (length={self.length}) is shorter than the longest atom "
                 f"(max_atom_len={self.max_atom_len}): lower max_atom_len or lengthen the timeline"
             )
-        if self.placement not in ("encoder", "table"):
-            raise ValueError(f"placement must be 'encoder' or 'table', got {self.placement!r}")
+        if self.placement not in PLACEMENTS:
+            raise ValueError(f"placement must be one of {PLACEMENTS}, got {self.placement!r}")
         if self.placement == "table" and self.num_trajectories < 1:
             raise ValueError("placement='table' needs num_trajectories (the table's row count)")
         if self.sampler not in ("euler", "heun"):
@@ -311,8 +324,10 @@ class SFMModel(nn.Module):
         )
         if c.placement == "encoder":
             self.placement = PlacementEncoder(c.channels, c.num_atoms, c.encoder_hidden, c.init_rate)
-        else:
+        elif c.placement == "table":
             self.placement = PlacementTable(c.num_trajectories, c.num_atoms, c.length, c.init_rate)
+        else:
+            self.placement = None  # tiling: inferred, nothing to learn
         self.context_encoder = context_encoder(c)
         self.velocity = VelocityNet(
             c.length,
@@ -365,10 +380,15 @@ class SFMModel(nn.Module):
         self, x: Tensor, valid: Tensor | None = None, index: Tensor | None = None, sample: bool | None = None
     ) -> Tensor:
         """``R_dec``: binary straight-through onsets ``(B, M, L)`` that explain ``x`` (any ``L >= K``)."""
-        self.check_inputs(x, valid, any_length=self.config.placement == "encoder")
+        c = self.config
+        self.check_inputs(x, valid, any_length=c.placement != "table")
         valid = (
             torch.ones(x.shape[0], x.shape[2], dtype=torch.bool, device=x.device) if valid is None else valid
         )
+        if c.placement == "tiling":
+            d = self.dictionary
+            weights, e = step_weights(valid, c.energy.start), c.energy
+            return tile(x, valid, d.effective_atoms(), d.integer_widths(), e.sparse, weights, e.geo)
         sample = self.training if sample is None else sample
         logits = self.placement_logits(x, valid, index)
         events = straight_through_bernoulli(logits, sample=sample) * self.onset_mask(valid)
@@ -468,7 +488,8 @@ class SFMModel(nn.Module):
     # ----------------------------------------------------------------------------- sampling
     @torch.no_grad()
     def sample_placement(self, cond: Tensor | None = None, num_samples: int = 1, **options) -> Tensor:
-        """Binary placements ``(B * num_samples, M, L)`` integrated from noise, thresholded at 0.5.
+        """Binary placements ``(B * num_samples, M, L)`` integrated from noise, thresholded at 0.5
+        (with ``placement="tiling"``: the legal chain of events nearest the flow's endpoint).
 
         ``options`` are :func:`sample_flow`'s (``noise``, ``steps``, ``sampler``, ``guidance``,
         ``valid_len``, ``batch_size``, ``known``, ``known_mask``, ``temperature``); here ``known``
@@ -477,6 +498,13 @@ class SFMModel(nn.Module):
         """
         with self.dictionary.frozen():  # the atoms do not change between network steps
             z1, onsets = sample_flow(self, self.dictionary.num_atoms, cond, num_samples, **options)
+            if self.config.placement == "tiling":
+                # trained on chains only: the legal chain nearest the endpoint in squared distance
+                # (choosing event e changes ||R - z1||^2 by 1 - 2 z1[e]), seams priced by continuity
+                d = self.dictionary
+                widths = d.integer_widths()
+                seams = self.config.continuity * continuity_costs(d.effective_atoms(), widths)
+                return best_chain(1 - 2 * z1, onsets[:, 0] > 0, widths, seams)
         return one_per_onset((z1 > 0.5).to(z1.dtype) * onsets, z1)
 
     @torch.no_grad()
@@ -509,6 +537,7 @@ class SFMModel(nn.Module):
         """
         keep = usage > min_fraction * usage.sum()
         self.dictionary.keep(keep)
-        self.placement.keep(keep)
+        if self.placement is not None:
+            self.placement.keep(keep)
         self.config.num_atoms = int(keep.sum())
         return keep

@@ -158,6 +158,112 @@ def decompose(gate_time: Tensor, widths: Tensor) -> list[list[Event]]:
     return out
 
 
+def event_costs(x: Tensor, valid: Tensor, effective_atoms: Tensor, masks: Tensor, mean: bool) -> Tensor:
+    """``(B, M, L)`` matching cost of atom ``j`` starting at step ``k``: ``||x[k+s] - dt_j[s]||^2``
+    over the atom's steps ``s`` (weighted by ``masks`` ``(M, K)``) that fall on valid steps; summed,
+    or with ``mean`` averaged over those steps."""
+    max_len = effective_atoms.shape[-1]
+    xw = F.pad(x, (0, max_len - 1)).unfold(-1, max_len, 1)  # (B, C, L, K)
+    vw = F.pad(valid.to(x.dtype), (0, max_len - 1)).unfold(-1, max_len, 1)  # (B, L, K)
+    mw = masks[None, :, None, :] * vw[:, None]  # (B, M, L, K)
+    cost = (
+        torch.einsum("bjks,bcks->bjk", mw, xw**2)
+        - 2 * torch.einsum("bjks,bcks,jcs->bjk", mw, xw, effective_atoms)
+        + torch.einsum("bjks,jcs->bjk", mw, effective_atoms**2)
+    )
+    return cost / mw.sum(-1).clamp(min=1e-3) if mean else cost
+
+
+@torch.no_grad()
+def best_chain(cost: Tensor, valid: Tensor, widths: Tensor, transition: Tensor | None = None) -> Tensor:
+    """The legal placement of least total cost: binary onsets ``(B, M, L)``.
+
+    A legal placement here is a chain of events, each starting where the previous one ends, that
+    covers the valid steps from step 0 with no gap and no overlap (the last event may run past the
+    end). Dynamic programming over (time, last atom) finds, exactly, the chain of least
+    ``sum_e cost[j_e, k_e] + sum_(e, e' consecutive) transition[j_e, j_e']``, in ``O(B M^2 L)``.
+
+    Args:
+        cost: ``(B, M, L)`` price of event ``(j, k)``.
+        valid: ``(B, L)`` booleans, a prefix of each row (onsets only there).
+        widths: ``(M,)`` integer lengths (rounded here).
+        transition: ``(M, M)`` price of atom ``j'`` right after atom ``j`` (default 0).
+    """
+    b, m, length = cost.shape
+    w = widths.detach().round().long().clamp(min=1)
+    max_len = int(w.max())
+    n = valid.sum(-1)  # (B,)
+    horizon = length + max_len
+    trans = cost.new_zeros(m, m) if transition is None else transition.detach().to(cost)
+    # best[:, t, j]: least cost of a chain that covers steps 0..t-1 and ends with atom j
+    best = torch.full((b, horizon, m), torch.inf, device=cost.device, dtype=cost.dtype)
+    previous = torch.zeros(b, horizon, m, dtype=torch.long, device=cost.device)
+    rows, atoms = torch.arange(b, device=cost.device), torch.arange(m, device=cost.device)
+    for t in range(1, horizon):
+        k = t - w  # (M,): where each atom would have to start to end at t
+        ok = (k >= 0)[None] & (k[None] < n[:, None])  # onsets only on valid steps
+        before = best[:, k.clamp(min=0)] + trans.T[None]  # (B, j, j'): chain to k ending in j', then j
+        before, previous[:, t] = before.min(-1)
+        before = torch.where(k[None] == 0, 0.0, before)  # the first event follows nothing
+        total = before + cost[:, atoms, k.clamp(0, length - 1)]
+        best[:, t] = torch.where(ok, total, torch.inf)
+    # end anywhere from the last valid step to max_len - 1 steps past it, with any atom
+    ends = n[:, None] + torch.arange(max_len, device=cost.device)[None]  # (B, max_len)
+    flat = best.gather(1, ends[..., None].expand(-1, -1, m)).reshape(b, -1).argmin(-1)
+    t, j = ends[rows, flat // m], flat % m
+    events = torch.zeros_like(cost)
+    while bool((t > 0).any()):
+        live = t > 0
+        k = (t - w[j]).clamp(min=0)
+        events[rows[live], j[live], k[live]] = 1.0
+        j = torch.where(live, previous[rows, t, j], j)
+        t = torch.where(live, k, t)
+    return events
+
+
+def continuity_costs(effective_atoms: Tensor, widths: Tensor) -> Tensor:
+    """``(M, M)`` spatial continuity ``||b_j - a_j'||^2`` of atom ``j'`` right after atom ``j``:
+    ``Psi_geo``'s spatial term for a pair of neighbouring events (``_event_ends`` in energy.py)."""
+    last = (widths.detach().round().long() - 1).clamp(0, effective_atoms.shape[-1] - 1)
+    end = effective_atoms[torch.arange(len(last)), :, last]  # (M, C)
+    return ((end[:, None] - effective_atoms[None, :, :, 0]) ** 2).sum(-1)
+
+
+@torch.no_grad()
+def tile(
+    x: Tensor,
+    valid: Tensor,
+    effective_atoms: Tensor,
+    widths: Tensor,
+    event_cost: float,
+    step_weights: Tensor | None = None,
+    continuity: float = 0.0,
+) -> Tensor:
+    """The exact least-energy legal placement of trajectories ``x``: binary onsets ``(B, M, L)``.
+
+    Among all chains of atoms that tile each trajectory (:func:`best_chain`), the one of least
+    ``sum ||x - D(R)||^2 + event_cost * events + continuity * sum ||b_e - a_e'||^2`` (the last sum
+    over neighbouring events). Times the step count that is ``Psi_rec + lambda_s Psi_sparse +
+    lambda_g Psi_geo`` with ``continuity = lambda_g``: on a chain, ``Psi_geo``'s vacancy factor
+    keeps only neighbours, and its temporal and overlap terms are zero (up to the overlap of the
+    soft length masks). The matching costs take ``O(B M L K)``.
+
+    Args:
+        x: ``(B, C, L)`` trajectories; valid: ``(B, L)`` booleans (a prefix of each row).
+        effective_atoms: ``(M, C, K)``; widths: ``(M,)`` integer lengths (rounded here).
+        event_cost: the price of one event, in units of squared error.
+        step_weights: ``(B, L)`` weight of each step's squared error (default 1).
+        continuity: the weight of the spatial continuity of neighbouring events.
+    """
+    max_len = effective_atoms.shape[-1]
+    w = widths.detach().round().clamp(1, max_len)
+    hard = (torch.arange(max_len, device=x.device)[None] < w[:, None]).to(x.dtype)
+    weights = valid.to(x.dtype) if step_weights is None else step_weights * valid
+    cost = event_costs(x, weights, effective_atoms.detach(), hard, mean=False)
+    transition = continuity * continuity_costs(effective_atoms, w) if continuity else None
+    return best_chain(cost + event_cost, valid, w, transition)
+
+
 class PlacementEncoder(nn.Module):
     """Amortized placement inference: a trajectory to onset logits ``l(x)``, ``(B, M, L)``.
 
@@ -202,16 +308,8 @@ class PlacementEncoder(nn.Module):
         h = F.gelu(self.inp(torch.cat([x * valid[:, None], valid[:, None].to(x.dtype)], 1)))
         for block in self.blocks:
             h = h + F.gelu(block(h))
-        max_len = effective_atoms.shape[-1]
         # Matching cost of atom j at onset k: mean over its masked steps of ||x[k+s] - dt_j[s]||^2.
-        xw = F.pad(x, (0, max_len - 1)).unfold(-1, max_len, 1)  # (B, C, L, K)
-        vw = F.pad(valid.to(x.dtype), (0, max_len - 1)).unfold(-1, max_len, 1)  # (B, L, K)
-        mw = soft_masks[None, :, None, :] * vw[:, None]  # (B, M, L, K)
-        cost = (
-            torch.einsum("bjks,bcks->bjk", mw, xw**2)
-            - 2 * torch.einsum("bjks,bcks,jcs->bjk", mw, xw, effective_atoms)
-            + torch.einsum("bjks,jcs->bjk", mw, effective_atoms**2)
-        ) / mw.sum(-1).clamp(min=1e-3)
+        cost = event_costs(x, valid, effective_atoms, soft_masks, mean=True)
         # Relative to the best atom at each onset: the best one gets the onset logit, the others less.
         relative = cost - cost.amin(dim=1, keepdim=True)
         return self.rate_head(h) + self.atom_head(h) - self.log_match_scale.exp() * relative

@@ -67,6 +67,12 @@ def add_common_args(p: argparse.ArgumentParser, default_steps: int = 3000) -> No
         "--residual", action="store_true", help="sfm adds its learned correction to the synthesis (residual)"
     )
     p.add_argument(
+        "--placement",
+        default="encoder",
+        choices=("encoder", "tiling"),
+        help="how sfm's dictionary side infers placements (SFMModelConfig.placement)",
+    )
+    p.add_argument(
         "--rotate",
         action="store_true",
         help="sfm and dense train on windows turned by random angles in the x-y plane (augmentation)",
@@ -119,6 +125,8 @@ def settings(args: argparse.Namespace) -> dict:
     for flag in ("time_tokens", "residual"):  # only when asked: rows saved before these existed stay reusable
         if getattr(args, flag):
             sfm[flag] = True
+    if args.placement != "encoder":
+        sfm["placement"] = args.placement
     steps = args.steps if args.steps is not None else steps
     batch = min(args.batch_size, 16) if args.smoke else args.batch_size
     cfg = {"steps": steps, "batch_size": batch, "lr": args.lr, "frame": args.frame, "net": net, "sfm": sfm}

@@ -18,7 +18,8 @@ translation-invariant pieces of motion, and a step no event covers stands still 
 to the origin. The methods, sfm (``SFMModel``; ``sfm-time-tokens`` adds one flow token per time
 step beside the atom tokens, ``SFMModelConfig.time_tokens``; ``sfm-residual`` adds the learned
 correction on top of the synthesis, ``SFMModelConfig.residual``; ``sfm-detached`` stops the flow's
-gradient at its target, ``SFMModelConfig.detach_target``) and the
+gradient at its target, ``SFMModelConfig.detach_target``; ``sfm-tiling`` infers placements by
+exact dynamic programming instead of the encoder, ``placement="tiling"``) and the
 dense ablation (``DenseFlowModel``, the same flow network on coordinates, no primitives), are
 trained on the same data with the same steps, batch and learning rate, then generate ``n =
 round(f * N)`` trajectories for each fraction ``f`` in 5 %, 10 % and 20 % of the dataset's size
@@ -63,6 +64,8 @@ SFM_VARIANTS = {
     "sfm-time-tokens": {"time_tokens": True},
     "sfm-residual": {"residual": True},
     "sfm-detached": {"detach_target": True},
+    "sfm-tiling": {"placement": "tiling"},
+    "sfm-tiling-time-tokens": {"placement": "tiling", "time_tokens": True},
 }
 METHODS = (*SFM_VARIANTS, "dense")
 FRAMES = ("displacement", "absolute")
@@ -140,15 +143,24 @@ def histogram_jsd(real: list[Tensor], generated: list[Tensor], bins: int) -> flo
 # ------------------------------------------------------------------------------ models
 
 
-def build(method: str, channels: int, length: int, args):
+def build(method: str, channels: int, length: int, frame: str, args):
     sizes = dict(SMOKE_MODEL if args.smoke else MODEL)
     for key in ("num_atoms", "max_atom_len", "dim", "depth"):
         if getattr(args, key) is not None:
             sizes[key] = getattr(args, key)
     sizes["max_atom_len"] = min(sizes["max_atom_len"], length)
     if method in SFM_VARIANTS:
+        # step 0 of the displacement frame is the start: an error there moves all the path's positions
+        start = float(length) if frame == "displacement" else 1.0
         return SFMModel(
-            SFMModelConfig(channels=channels, length=length, cond_dim=0, **SFM_VARIANTS[method], **sizes)
+            SFMModelConfig(
+                channels=channels,
+                length=length,
+                cond_dim=0,
+                energy={"start": start},
+                **SFM_VARIANTS[method],
+                **sizes,
+            )
         )
     shared = {k: v for k, v in sizes.items() if k in DenseFlowConfig.__dataclass_fields__}
     return DenseFlowModel(DenseFlowConfig(channels=channels, length=length, cond_dim=0, **shared))
@@ -309,7 +321,7 @@ def main(argv: list[str] | None = None) -> dict:
     for method, frame in [(m, frames[f]) for m in args.methods for f in args.frames]:
         name = f"{method} ({frame.name})"
         torch.manual_seed(args.seed)  # the initial weights too: the same command gives the same numbers
-        model = build(method, channels, length, args)
+        model = build(method, channels, length, frame.name, args)
         train_s = train(model, frame.to_model(x, valid), valid, args, progress)
         models[name] = model.config.to_dict()
         row = {"method": name, "frame": frame.name, "jsd": {}, "jsd_std": {}, "train_s": train_s}

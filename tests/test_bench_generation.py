@@ -120,7 +120,10 @@ def test_b5_sfm_variants_build_the_options_they_name():
     b5 = script("bench_unconditional")
     sizes = Namespace(smoke=True, num_atoms=None, max_atom_len=None, dim=None, depth=None)
     for method, options in b5.SFM_VARIANTS.items():
-        model = b5.build(method, 2, 20, sizes)
+        model = b5.build(method, 2, 20, "displacement", sizes)
+        assert model.config.placement == options.get("placement", "encoder"), method
+        assert model.config.energy.start == 20.0, "displacement: step 0 (the start) weighs the length"
+        assert b5.build(method, 2, 20, "absolute", sizes).config.energy.start == 1.0
         assert model.config.time_tokens == options.get("time_tokens", False), method
         assert model.config.residual == options.get("residual", False), method
         assert model.config.detach_target == options.get("detach_target", False), method

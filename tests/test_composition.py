@@ -2,8 +2,9 @@
 
 import pytest
 import torch
+from torch import Tensor
 
-from lerobot_sfm.placement import decompose, gate, synthesize, time_to_band
+from lerobot_sfm.placement import decompose, gate, synthesize, tile, time_to_band
 from lerobot_sfm.primitives import PrimitiveDictionary
 
 
@@ -111,3 +112,75 @@ def test_one_event_per_onset_keeps_the_strongest_and_the_gradients_of_silent_eve
     events.sum().backward()
     assert logits.grad[0, 0, 0] == 0  # the dropped loser
     assert (logits.grad[0, 2] != 0).all() and logits.grad[0, 1, 0] != 0  # silent events and the winner
+
+
+def _tilings(widths: list[int], n: int, start: int = 0):
+    """Every chain of atoms from ``start`` that covers steps ``0..n-1`` (the last may run past)."""
+    if start >= n:
+        yield []
+        return
+    for j, w in enumerate(widths):
+        for rest in _tilings(widths, n, start + w):
+            yield [(j, start), *rest]
+
+
+@pytest.mark.parametrize(
+    "event_cost, start_weight, continuity",
+    [(0.0, 1.0, 0.0), (0.4, 1.0, 0.0), (0.4, 5.0, 0.0), (0.4, 1.0, 0.7)],
+)
+def test_tiling_is_the_least_energy_chain_of_atoms(event_cost, start_weight, continuity):
+    """The dynamic programme against every legal tiling, enumerated, on short noisy paths."""
+    g = torch.Generator().manual_seed(3)
+    widths = torch.tensor([1.0, 2.0, 3.0, 3.0])
+    masks = (torch.arange(4)[None] < widths[:, None]).float()
+    atoms = torch.randn(4, 2, 4, generator=g) * masks[:, None]
+    x = torch.randn(3, 2, 7, generator=g)
+    valid = torch.ones(3, 7, dtype=torch.bool)
+    valid[1, 5:] = False
+    valid[2, 2:] = False
+    weights = torch.ones(3, 7)
+    weights[:, 0] = start_weight
+    events = tile(x, valid, atoms, widths, event_cost, weights, continuity)
+
+    def energy(row: int, ev: Tensor) -> float:
+        x_hat = synthesize(gate(ev[None], widths, masks), atoms)
+        err = ((x[row] - x_hat[0]) ** 2).sum(0) * weights[row] * valid[row]
+        chain = sorted((int(k), int(j)) for j, k in ev.nonzero().tolist())
+        seams = sum(  # end of one atom to the start of the next, written out
+            float(((atoms[j, :, int(widths[j]) - 1] - atoms[j2, :, 0]) ** 2).sum())
+            for (_, j), (_, j2) in zip(chain, chain[1:], strict=False)
+        )
+        return float(err.sum()) + event_cost * float(ev.sum()) + continuity * seams
+
+    for row in range(3):
+        n = int(valid[row].sum())
+        best = float("inf")
+        for chain in _tilings([int(w) for w in widths], n):
+            ev = torch.zeros(4, 7)
+            for j, k in chain:
+                ev[j, k] = 1
+            best = min(best, energy(row, ev))
+        assert energy(row, events[row]) == pytest.approx(best, abs=1e-5), row
+        onsets = events[row].sum(0).nonzero()[:, 0].tolist()
+        assert onsets[0] == 0 and max(onsets) < n, "a chain from step 0, onsets on valid steps only"
+
+
+def test_tiling_recovers_a_composition_of_the_atoms_exactly():
+    g = torch.Generator().manual_seed(0)
+    d = PrimitiveDictionary(5, 2, 4)
+    with torch.no_grad():
+        d.atoms.normal_(generator=g)
+        d.width_logits.copy_(torch.tensor([-9.0, -0.7, 0.7, 9.0, 9.0]))  # lengths 1, 2, 3, 4, 4
+    widths, atoms = d.integer_widths().detach(), d.effective_atoms().detach()
+    truth = torch.zeros(4, 5, 20)
+    for row in truth:
+        t = 0
+        while t < 20:
+            j = int(torch.randint(5, (1,), generator=g))
+            row[j, t] = 1
+            t += round(float(widths[j]))
+    x = synthesize(gate(truth, widths, d.length_masks().detach()), atoms)
+    events = tile(x, torch.ones(4, 20, dtype=torch.bool), atoms, widths, event_cost=1e-3)
+    x_hat = synthesize(gate(events, widths, d.length_masks().detach()), atoms)
+    assert torch.allclose(x_hat, x, atol=1e-5)
+    assert (events.sum((1, 2)) <= truth.sum((1, 2))).all(), "never more events than needed"

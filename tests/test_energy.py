@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from lerobot_sfm.energy import event_budget, geometry, geometry_literal, primitive_integrity
+from lerobot_sfm.energy import event_budget, geometry, geometry_literal, primitive_integrity, reconstruction
 from lerobot_sfm.placement import gate
 from lerobot_sfm.primitives import PrimitiveDictionary
 
@@ -123,3 +123,15 @@ def test_event_budget_counts_events_and_has_gradient_at_zero():
     valid = torch.ones(1, 5, dtype=torch.bool)
     event_budget(events, valid).sum().backward()
     assert logits.grad.abs().min() > 0  # events that are off still feel the budget
+
+
+def test_start_weight_scales_only_the_first_steps_error():
+    x = torch.zeros(2, 2, 5)
+    x_hat = torch.ones(2, 2, 5)  # squared error 2 per step
+    valid = torch.ones(2, 5, dtype=torch.bool)
+    valid[1, 3:] = False
+    plain = reconstruction(x, x_hat, valid)
+    weighted = reconstruction(x, x_hat, valid, start=5.0)
+    assert torch.allclose(plain, torch.tensor([2.0, 2.0]))
+    # step 0 counts 5 times: (5 * 2 + 4 * 2) / 5 and (5 * 2 + 2 * 2) / 3; the divisor stays the step count
+    assert torch.allclose(weighted, torch.tensor([18 / 5, 14 / 3]))

@@ -4,6 +4,7 @@ import pytest
 import torch
 
 from lerobot_sfm.model import SFMModel, SFMModelConfig
+from lerobot_sfm.placement import best_chain
 
 
 def small_model(**kw) -> SFMModel:
@@ -292,3 +293,45 @@ def test_residual_correction_learns_what_the_composition_misses_and_leaves_the_a
         opt.step()
     assert float(model.loss(x, cond=cond)[1]["residual"].mean()) < 0.5 * first
     assert model.generate(cond, num_samples=2).shape == (6, 2, 2, 16)
+
+
+def test_tiling_placement_learns_the_atoms_without_an_encoder():
+    torch.manual_seed(0)
+    model = small_model(placement="tiling")
+    assert model.placement is None
+    x, cond = batch()
+    model.dictionary.init_from_segments(x)
+    events = model.infer_placement(x)
+    assert not events.requires_grad and set(events.unique().tolist()) <= {0.0, 1.0}
+    first = model.energy(x, torch.ones(6, 16, dtype=torch.bool), events)[1]["rec"].mean()
+    opt = torch.optim.Adam(model.parameters(), lr=1e-2)
+    for _ in range(30):
+        loss, parts = model.loss(x, cond=cond)
+        opt.zero_grad()
+        loss.mean().backward()
+        assert model.dictionary.atoms.grad.abs().sum() > 0
+        opt.step()
+    assert float(parts["psi_rec"].mean()) < 0.8 * float(first), "the atoms fit the data they tile"
+    # the tiling follows the timeline it is given (any length >= K), like the encoder
+    longer = model.infer_placement(torch.randn(2, 2, 24).cumsum(-1))
+    assert longer.shape == (2, 8, 24) and longer[:, :, 0].sum() == 2
+
+
+def test_tiling_model_samples_legal_chains_that_follow_the_flow():
+    torch.manual_seed(0)
+    model = small_model(placement="tiling")
+    x, cond = batch()
+    model.dictionary.init_from_segments(x)
+    lengths = torch.tensor([16.0, 11.0, 7.0]).repeat_interleave(2)
+    events = model.sample_placement(cond[:3], 2, valid_len=lengths)
+    widths = model.dictionary.integer_widths().round()
+    for row, n in zip(events, lengths.long().tolist(), strict=True):
+        atoms, onsets = row.nonzero(as_tuple=True)
+        order = onsets.argsort()
+        starts, ends = onsets[order], onsets[order] + widths[atoms[order]].long()
+        assert starts[0] == 0 and (starts[1:] == ends[:-1]).all(), "each event starts where the last ends"
+        assert ends[-1] >= n and starts[-1] < n, "the chain covers exactly the sampled length"
+    # the chain nearest the endpoint: where the endpoint is itself a chain, the chain is returned
+    chain = events[:1]
+    z1 = chain + 0.2 * torch.randn_like(chain).clamp(-1, 1)
+    assert torch.equal(best_chain(1 - 2 * z1, torch.ones(1, 16, dtype=torch.bool), widths), chain)

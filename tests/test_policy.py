@@ -84,10 +84,12 @@ def test_config_defaults_and_delta_indices():
 
 def test_model_options_reach_the_model():
     """The policy's flow and residual switches are the SFMModel's, not just config fields."""
-    for kw in (dict(), dict(residual=True, detach_target=True, time_tokens=True)):
+    for kw in (dict(), dict(residual=True, detach_target=True, time_tokens=True, placement="tiling")):
         model = make_policy(**kw).model
         for name in ("residual", "detach_target", "time_tokens"):
             assert getattr(model.config, name) == kw.get(name, False), name
+        assert model.config.placement == kw.get("placement", "encoder")
+        assert (model.placement is None) == (kw.get("placement") == "tiling"), "tiling learns no encoder"
 
 
 @pytest.mark.parametrize(
@@ -96,6 +98,7 @@ def test_model_options_reach_the_model():
         (dict(n_action_steps=17), "n_action_steps"),
         (dict(max_atom_len=20), "max_atom_len"),
         (dict(action_frame="x"), "action_frame"),
+        (dict(placement="table"), "placement"),
     ],
 )
 def test_config_rejects_bad_values(kw, match):

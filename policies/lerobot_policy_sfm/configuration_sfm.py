@@ -10,6 +10,7 @@ from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
 ACTION_FRAMES = ("relative", "displacement", "absolute")
+PLACEMENTS = ("encoder", "tiling")
 
 
 @PreTrainedConfig.register_subclass("sfm")
@@ -37,6 +38,10 @@ class SFMConfig(PreTrainedConfig):
         depth: layers of the velocity transformer. Default 2.
         heads: attention heads (must divide ``dim``). Default 4.
         context_hidden: width of the context encoder MLP. Default 256.
+        placement: how the dictionary side explains a demonstrated chunk (``SFMModelConfig.placement``):
+            ``"encoder"``, amortized onset logits with straight-through Bernoulli onsets; ``"tiling"``,
+            no parameters, the exact least-energy chain of atoms by dynamic programming. Default
+            ``"encoder"``.
         energy_sparse: ``lambda_s``, cost per event. Default 1.0.
         energy_prim: ``lambda_p``, cost of an owner change inside a smooth stretch. Default 0.01.
         energy_geo: ``lambda_g``, weight of the event-geometry term. Default 0.01.
@@ -94,6 +99,7 @@ class SFMConfig(PreTrainedConfig):
     depth: int = 2
     heads: int = 4
     context_hidden: int = 256
+    placement: str = "encoder"
 
     energy_sparse: float = 1.0
     energy_prim: float = 0.01
@@ -156,6 +162,11 @@ class SFMConfig(PreTrainedConfig):
         if self.sample_temperature < 0:
             raise ValueError(
                 f"sample_temperature must be >= 0 (0: deterministic chunks), got {self.sample_temperature}"
+            )
+        if self.placement not in PLACEMENTS:
+            raise ValueError(
+                f"placement must be one of {PLACEMENTS}, got {self.placement!r} (a per-trajectory table "
+                f"cannot follow a dataset of chunks)"
             )
         if self.action_frame not in ACTION_FRAMES:
             raise ValueError(f"action_frame must be one of {ACTION_FRAMES}, got {self.action_frame!r}")

@@ -83,6 +83,7 @@ class SFMPolicy(PreTrainedPolicy):
                 depth=config.depth,
                 heads=config.heads,
                 context_hidden=config.context_hidden,
+                placement=config.placement,
                 beta=config.beta,
                 p_uncond=config.p_uncond,
                 guidance=config.guidance,
