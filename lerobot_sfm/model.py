@@ -24,7 +24,6 @@ from .placement import (
     PlacementTable,
     best_chain,
     binarize,
-    continuity_costs,
     decompose,
     gate,
     one_per_onset,
@@ -69,9 +68,6 @@ class SFMModelConfig:
         time_tokens: give the velocity network one token per time step beside the atom tokens
             (:class:`lerobot_sfm.flow.VelocityNet`), so attention sees event order along the
             timeline; measured no better on B3 and B5 (``docs/benchmarks.md``), hence off.
-        continuity: with ``placement="tiling"``, the price per unit of ``||b_e - a_e'||^2`` (an
-            atom's last step to the next one's first) when the flow's endpoint is decoded into the
-            nearest chain of events: 0 takes the nearest chain as it is.
         residual: add a small learned correction to the synthesis (METHOD's precision lever; off
             by default, so that every generated step is an atom's column verbatim).
         energy: weights of the legality energy.
@@ -101,7 +97,6 @@ class SFMModelConfig:
     detach_target: bool = False
     null_weight: float = 0.25
     time_tokens: bool = False
-    continuity: float = 0.0
     residual: bool = False
     energy: EnergyWeights = field(default_factory=EnergyWeights)
 
@@ -500,11 +495,8 @@ class SFMModel(nn.Module):
             z1, onsets = sample_flow(self, self.dictionary.num_atoms, cond, num_samples, **options)
             if self.config.placement == "tiling":
                 # trained on chains only: the legal chain nearest the endpoint in squared distance
-                # (choosing event e changes ||R - z1||^2 by 1 - 2 z1[e]), seams priced by continuity
-                d = self.dictionary
-                widths = d.integer_widths()
-                seams = self.config.continuity * continuity_costs(d.effective_atoms(), widths)
-                return best_chain(1 - 2 * z1, onsets[:, 0] > 0, widths, seams)
+                # (choosing event e changes ||R - z1||^2 by 1 - 2 z1[e])
+                return best_chain(1 - 2 * z1, onsets[:, 0] > 0, self.dictionary.integer_widths())
         return one_per_onset((z1 > 0.5).to(z1.dtype) * onsets, z1)
 
     @torch.no_grad()
