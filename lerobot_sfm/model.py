@@ -5,8 +5,9 @@
 ``R_dec`` is the placement the dictionary side infers for the trajectory (straight-through
 Bernoulli over the placement encoder's logits, the paper's per-trajectory table, or the exact
 least-energy tiling by dynamic programming, which has no parameters), ``R_flow`` the
-flow's endpoint estimate. Sampling integrates the flow from noise, thresholds at 0.5 and
-synthesises the trajectory from the dictionary: every step of the output is a step of an atom.
+flow's endpoint estimate. Sampling integrates the flow from noise, thresholds at 0.5 (the tiling
+takes the nearest chain of events instead) and synthesises the trajectory from the dictionary:
+every step of the output is a step of an atom.
 """
 
 from __future__ import annotations
@@ -374,7 +375,8 @@ class SFMModel(nn.Module):
     def infer_placement(
         self, x: Tensor, valid: Tensor | None = None, index: Tensor | None = None, sample: bool | None = None
     ) -> Tensor:
-        """``R_dec``: binary straight-through onsets ``(B, M, L)`` that explain ``x`` (any ``L >= K``)."""
+        """``R_dec``: binary onsets ``(B, M, L)`` that explain ``x`` (any ``L >= K`` unless a table):
+        straight-through for the encoder and the table, constants for the tiling."""
         c = self.config
         self.check_inputs(x, valid, any_length=c.placement != "table")
         valid = (

@@ -230,15 +230,18 @@ def test_sample_temperature_zero_gives_the_deterministic_chunk_every_time():
         make_policy(sample_temperature=-1.0)
 
 
-@pytest.mark.parametrize("time_tokens", [False, True])
-def test_save_and_load_give_identical_actions(tmp_path, time_tokens):
-    policy = make_policy(time_tokens=time_tokens)
+@pytest.mark.parametrize("time_tokens, placement", [(False, "encoder"), (True, "encoder"), (False, "tiling")])
+def test_save_and_load_give_identical_actions(tmp_path, time_tokens, placement):
+    policy = make_policy(time_tokens=time_tokens, placement=placement)
     policy.train()
     policy.forward(train_batch())  # seeds the atoms
     policy.eval()
     policy.save_pretrained(tmp_path / "ckpt")
     loaded = SFMPolicy.from_pretrained(tmp_path / "ckpt")
     assert bool(loaded.atoms_initialized) and loaded.config.time_tokens == time_tokens
+    assert loaded.config.placement == placement and (loaded.model.placement is None) == (
+        placement == "tiling"
+    )
     assert (loaded.model.velocity.step_head is not None) == time_tokens
     obs = observation(train_batch(seed=1))
     for noise in (torch.zeros(4, 8, 8), torch.randn(4, 8, 8, generator=torch.Generator().manual_seed(3))):
