@@ -65,7 +65,6 @@ SFM_VARIANTS = {
     "sfm-residual": {"residual": True},
     "sfm-detached": {"detach_target": True},
     "sfm-tiling": {"placement": "tiling"},
-    "sfm-tiling-time-tokens": {"placement": "tiling", "time_tokens": True},
 }
 METHODS = (*SFM_VARIANTS, "dense")
 FRAMES = ("displacement", "absolute")
