@@ -14,7 +14,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from .placement import time_to_band
+from .placement import event_ends, time_to_band
 
 
 @dataclass
@@ -81,13 +81,6 @@ def primitive_integrity(gate_time: Tensor, x: Tensor, valid: Tensor, tau: float)
     return (change * w_band[:, None]).sum((1, 2, 3)) / _count(valid)
 
 
-def _event_ends(effective_atoms: Tensor, widths: Tensor) -> tuple[Tensor, Tensor]:
-    """Start points ``a_j = dt_j[:, 0]`` and end points ``b_j = dt_j[:, wbar_j - 1]``, ``(M, C)`` each."""
-    last = (widths.detach().round().long() - 1).clamp(0, effective_atoms.shape[-1] - 1)
-    end = effective_atoms.gather(-1, last[:, None, None].expand(-1, effective_atoms.shape[1], 1))[..., 0]
-    return effective_atoms[..., 0], end
-
-
 def geometry(
     events: Tensor, effective_atoms: Tensor, widths: Tensor, soft_masks: Tensor, eta: float, rho: float
 ) -> Tensor:
@@ -107,7 +100,7 @@ def geometry(
     """
     b, m, length = events.shape
     max_len = soft_masks.shape[-1]
-    start, end = _event_ends(effective_atoms, widths)
+    start, end = event_ends(effective_atoms, widths)
     n = events.sum(1)  # (B, L)
 
     q = torch.prod(1 - events, dim=1)  # (B, L)
@@ -142,7 +135,7 @@ def geometry_literal(
     """The double sum over event pairs written out, ``O((M L)^2)``: the reference for :func:`geometry`."""
     b, m, length = events.shape
     max_len = soft_masks.shape[-1]
-    start, end = _event_ends(effective_atoms, widths)
+    start, end = event_ends(effective_atoms, widths)
     spatial = ((end[:, None, :] - start[None, :, :]) ** 2).sum(-1)  # (j, j')
     total = events.new_zeros(b)
     for k in range(length):

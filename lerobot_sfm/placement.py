@@ -221,12 +221,18 @@ def best_chain(cost: Tensor, valid: Tensor, widths: Tensor, transition: Tensor |
     return events
 
 
+def event_ends(effective_atoms: Tensor, widths: Tensor) -> tuple[Tensor, Tensor]:
+    """Start points ``a_j = dt_j[:, 0]`` and end points ``b_j = dt_j[:, wbar_j - 1]``, ``(M, C)`` each."""
+    last = (widths.detach().round().long() - 1).clamp(0, effective_atoms.shape[-1] - 1)
+    end = effective_atoms.gather(-1, last[:, None, None].expand(-1, effective_atoms.shape[1], 1))[..., 0]
+    return effective_atoms[..., 0], end
+
+
 def continuity_costs(effective_atoms: Tensor, widths: Tensor) -> Tensor:
     """``(M, M)`` spatial continuity ``||b_j - a_j'||^2`` of atom ``j'`` right after atom ``j``:
-    ``Psi_geo``'s spatial term for a pair of neighbouring events (``_event_ends`` in energy.py)."""
-    last = (widths.detach().round().long() - 1).clamp(0, effective_atoms.shape[-1] - 1)
-    end = effective_atoms[torch.arange(len(last)), :, last]  # (M, C)
-    return ((end[:, None] - effective_atoms[None, :, :, 0]) ** 2).sum(-1)
+    ``Psi_geo``'s spatial term for a pair of neighbouring events."""
+    start, end = event_ends(effective_atoms, widths)
+    return ((end[:, None] - start[None]) ** 2).sum(-1)
 
 
 @torch.no_grad()
