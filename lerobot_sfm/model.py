@@ -35,6 +35,7 @@ from .placement import (
 from .primitives import PrimitiveDictionary
 
 PLACEMENTS = ("encoder", "table", "tiling")
+FLOW_OUTPUTS = ("velocity", "posterior")
 
 
 @dataclass
@@ -69,6 +70,13 @@ class SFMModelConfig:
         time_tokens: give the velocity network one token per time step beside the atom tokens
             (:class:`lerobot_sfm.flow.VelocityNet`), so attention sees event order along the
             timeline; measured no better on B3 and B5 (``docs/benchmarks.md``), hence off.
+        flow_output: what the velocity network's head gives. ``"velocity"``: ``v`` itself, trained by
+            regression on ``R - Z_0`` (METHOD's objective). ``"posterior"``: at every step, logits
+            over "atom j starts here" and "no onset" (fixed at 0); their softmax is the posterior
+            mean ``E[R | Z_t]`` of a placement with at most one event a step, and the velocity is
+            ``(E[R | Z_t] - Z_t) / (1 - t)``, the same flow. Trained with cross-entropy on the
+            target's onsets (variational flow matching, Eijkelboom et al. 2024): a 64-way choice a
+            step learns far faster than 64 regressed velocities (``docs/benchmarks.md``).
         residual: add a small learned correction to the synthesis (METHOD's precision lever; off
             by default, so that every generated step is an atom's column verbatim).
         energy: weights of the legality energy.
@@ -98,6 +106,7 @@ class SFMModelConfig:
     detach_target: bool = False
     null_weight: float = 0.25
     time_tokens: bool = False
+    flow_output: str = "velocity"
     residual: bool = False
     energy: EnergyWeights = field(default_factory=EnergyWeights)
 
@@ -123,6 +132,13 @@ class SFMModelConfig:
             raise ValueError("placement='table' needs num_trajectories (the table's row count)")
         if self.sampler not in ("euler", "heun"):
             raise ValueError(f"sampler must be 'euler' or 'heun', got {self.sampler!r}")
+        if self.flow_output not in FLOW_OUTPUTS:
+            raise ValueError(f"flow_output must be one of {FLOW_OUTPUTS}, got {self.flow_output!r}")
+        if self.flow_output == "posterior" and self.sampler == "heun":
+            raise ValueError(
+                "sampler='heun' needs flow_output='velocity': Heun's last corrector evaluates the field at "
+                "t = 1, where the posterior's velocity (E[R | Z_t] - Z_t) / (1 - t) is undefined; use 'euler'"
+            )
         if self.dim % self.heads:
             raise ValueError(f"dim ({self.dim}) must be divisible by heads ({self.heads})")
 
@@ -135,6 +151,27 @@ def check_finite(name: str, value: Tensor) -> None:
     if not torch.isfinite(value).all():
         bad = (~torch.isfinite(value)).nonzero()[0].tolist()
         raise ValueError(f"{name} holds NaN or inf (first at index {bad}); clean or drop those samples")
+
+
+def onset_posterior(logits: Tensor) -> Tensor:
+    """``(B, M, L)`` onset logits to ``E[R | Z_t]``: a softmax over the ``M`` atoms and "no onset"
+    (logit 0) at every step, of which the ``M`` atom rows are kept."""
+    return torch.cat([logits, torch.zeros_like(logits[:, :1])], 1).softmax(1)[:, :-1]
+
+
+def onset_cross_entropy(logits: Tensor, target: Tensor, steps: Tensor) -> Tensor:
+    """``(B,)`` cross-entropy of the per-step onset distribution against ``target`` ``(B, M, L)``
+    (at most one event a step), summed over the ``steps`` ``(B, L)`` that count.
+
+    The target is detached whatever ``detach_target`` says: a log-loss is lowest for a step with
+    no onset, so its gradient would teach a placement encoder to emit no events at all (measured:
+    it does within 30 steps). The dictionary side still meets the flow through ``beta * Psi(R_flow)``.
+    """
+    target = target.detach()
+    log_p = torch.cat([logits, torch.zeros_like(logits[:, :1])], 1).log_softmax(1)
+    none = (1 - target.sum(1, keepdim=True)).clamp(min=0)
+    nll = -(torch.cat([target, none], 1) * log_p).sum(1)
+    return (nll * steps).sum(1)
 
 
 def context_encoder(config) -> nn.Module | None:
@@ -434,6 +471,21 @@ class SFMModel(nn.Module):
         drop: Tensor | None = None,
         valid_len: Tensor | None = None,
     ) -> Tensor:
+        """``dZ/dt`` at ``(z, t)``; with ``flow_output="posterior"``, ``(E[R | Z_t] - Z_t) / (1 - t)``."""
+        out = self.flow_head(z, t, h, drop, valid_len)
+        if self.config.flow_output == "velocity":
+            return out
+        return (onset_posterior(out) - z) / (1 - t).clamp(min=1e-3).view(-1, 1, 1)
+
+    def flow_head(
+        self,
+        z: Tensor,
+        t: Tensor,
+        h: Tensor | None,
+        drop: Tensor | None = None,
+        valid_len: Tensor | None = None,
+    ) -> Tensor:
+        """The velocity network's raw ``(B, M, L)`` output: velocities, or onset logits (``flow_output``)."""
         d = self.dictionary
         return self.velocity(z, t, d.soft_widths(), d.effective_atoms(), h, drop, valid_len)
 
@@ -467,10 +519,13 @@ class SFMModel(nn.Module):
         h = self.encode_context(cond)
         drop = torch.rand(b, device=x.device) < c.p_uncond if h is not None else None
         valid_len = onsets.sum((1, 2))
-        v = self.velocity_field(z_t, t, h, drop, valid_len)
-        fm = ((v - v_target) ** 2 * onsets).sum((1, 2)) / (c.num_atoms * valid_len.clamp(min=1))
-
-        r_end = endpoint(z_t, t, v)
+        out = self.flow_head(z_t, t, h, drop, valid_len)
+        if c.flow_output == "velocity":
+            fm = ((out - v_target) ** 2 * onsets).sum((1, 2)) / (c.num_atoms * valid_len.clamp(min=1))
+            r_end = endpoint(z_t, t, out)
+        else:  # endpoint(z_t, t, velocity) is the posterior itself
+            fm = onset_cross_entropy(out, target, onsets[:, 0]) / valid_len.clamp(min=1)
+            r_end = onset_posterior(out)
         r_flow = one_per_onset(binarize(r_end) * onsets, r_end)
         psi_flow, _, _ = self.energy(x, valid, r_flow)
         loss = psi_dec + fm + c.beta * psi_flow

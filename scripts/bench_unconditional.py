@@ -19,7 +19,9 @@ to the origin. The methods, sfm (``SFMModel``; ``sfm-time-tokens`` adds one flow
 step beside the atom tokens, ``SFMModelConfig.time_tokens``; ``sfm-residual`` adds the learned
 correction on top of the synthesis, ``SFMModelConfig.residual``; ``sfm-detached`` stops the flow's
 gradient at its target, ``SFMModelConfig.detach_target``; ``sfm-tiling`` infers placements by
-exact dynamic programming instead of the encoder, ``placement="tiling"``) and the
+exact dynamic programming instead of the encoder, ``placement="tiling"``; ``sfm-tiling-posterior``
+has the flow's network give per-step onset logits trained by cross-entropy,
+``flow_output="posterior"``) and the
 dense ablation (``DenseFlowModel``, the same flow network on coordinates, no primitives), are
 trained on the same data with the same steps, batch and learning rate, then generate ``n =
 round(f * N)`` trajectories for each fraction ``f`` in 5 %, 10 % and 20 % of the dataset's size
@@ -65,6 +67,7 @@ SFM_VARIANTS = {
     "sfm-residual": {"residual": True},
     "sfm-detached": {"detach_target": True},
     "sfm-tiling": {"placement": "tiling"},
+    "sfm-tiling-posterior": {"placement": "tiling", "flow_output": "posterior"},
 }
 METHODS = (*SFM_VARIANTS, "dense")
 FRAMES = ("displacement", "absolute")

@@ -127,6 +127,7 @@ def test_b5_sfm_variants_build_the_options_they_name():
         assert model.config.time_tokens == options.get("time_tokens", False), method
         assert model.config.residual == options.get("residual", False), method
         assert model.config.detach_target == options.get("detach_target", False), method
+        assert model.config.flow_output == options.get("flow_output", "velocity"), method
         assert (model.residual is not None) == model.config.residual, method
 
 

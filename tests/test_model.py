@@ -19,6 +19,16 @@ def batch(b=6, length=16, seed=0):
     return x, torch.randn(b, 4, generator=g)
 
 
+def assert_legal_chains(events, widths, lengths):
+    """Every row of ``events`` ``(B, M, L)`` is a gap-free chain from step 0 covering its length."""
+    for row, n in zip(events, lengths, strict=True):
+        atoms, onsets = row.nonzero(as_tuple=True)
+        order = onsets.argsort()
+        starts, ends = onsets[order], onsets[order] + widths[atoms[order]].long()
+        assert starts[0] == 0 and (starts[1:] == ends[:-1]).all(), "each event starts where the last ends"
+        assert ends[-1] >= n and starts[-1] < n, "the chain covers exactly the sampled length"
+
+
 def test_joint_loss_sends_finite_nonzero_gradients_everywhere():
     torch.manual_seed(0)
     model = small_model(init_rate=0.3)
@@ -325,13 +335,55 @@ def test_tiling_model_samples_legal_chains_that_follow_the_flow():
     lengths = torch.tensor([16.0, 11.0, 7.0]).repeat_interleave(2)
     events = model.sample_placement(cond[:3], 2, valid_len=lengths)
     widths = model.dictionary.integer_widths().round()
-    for row, n in zip(events, lengths.long().tolist(), strict=True):
-        atoms, onsets = row.nonzero(as_tuple=True)
-        order = onsets.argsort()
-        starts, ends = onsets[order], onsets[order] + widths[atoms[order]].long()
-        assert starts[0] == 0 and (starts[1:] == ends[:-1]).all(), "each event starts where the last ends"
-        assert ends[-1] >= n and starts[-1] < n, "the chain covers exactly the sampled length"
+    assert_legal_chains(events, widths, lengths.long().tolist())
     # the chain nearest the endpoint: where the endpoint is itself a chain, the chain is returned
     chain = events[:1]
     z1 = chain + 0.2 * torch.randn_like(chain).clamp(-1, 1)
     assert torch.equal(best_chain(1 - 2 * z1, torch.ones(1, 16, dtype=torch.bool), widths), chain)
+
+
+def test_posterior_output_is_the_same_flow_with_its_velocity_from_the_onset_posterior():
+    torch.manual_seed(0)
+    model = small_model(placement="tiling", flow_output="posterior")
+    x, cond = batch()
+    model.dictionary.init_from_segments(x)
+    with torch.no_grad():  # a non-trivial head, so the check below can fail
+        model.velocity.head.weight.normal_(0, 0.5)
+        model.velocity.head.bias.normal_(0, 0.5)
+    z, t = torch.randn(6, 8, 16), torch.rand(6)
+    h = model.encode_context(cond)
+    logits = model.flow_head(z, t, h)
+    p = torch.softmax(torch.cat([logits, torch.zeros(6, 1, 16)], 1), 1)
+    assert torch.allclose(p.sum(1), torch.ones(6, 16)), "atoms and 'no onset' share each step"
+    v = model.velocity_field(z, t, h)
+    torch.testing.assert_close(v, (p[:, :8] - z) / (1 - t).view(-1, 1, 1))
+    # so the endpoint R_flow = Z_t + (1 - t) v is the posterior, and Euler's last step lands on it
+    torch.testing.assert_close(z + (1 - t).view(-1, 1, 1) * v, p[:, :8])
+    with pytest.raises(ValueError, match="sampler='heun' needs flow_output='velocity'"):
+        small_model(flow_output="posterior", sampler="heun")
+    with pytest.raises(ValueError, match="flow_output must be one of"):
+        small_model(flow_output="logits")
+
+
+def test_posterior_output_learns_which_atom_starts_where():
+    """Trained on the tiling's chains, the cross-entropy falls, the dictionary still learns (the
+    flow's loss does not reach it: its target is detached) and samples are legal chains."""
+    torch.manual_seed(0)
+    model = small_model(placement="tiling", flow_output="posterior")
+    x, cond = batch()
+    model.dictionary.init_from_segments(x)
+    opt = torch.optim.Adam(model.parameters(), lr=1e-2)
+    flows = []
+    for step in range(60):
+        loss, parts = model.loss(x, cond=cond)
+        opt.zero_grad()
+        if step == 0:
+            parts["flow"].mean().backward(retain_graph=True)
+            assert model.dictionary.atoms.grad is None or float(model.dictionary.atoms.grad.abs().sum()) == 0
+            assert float(model.velocity.head.weight.grad.abs().sum()) > 0
+            opt.zero_grad()
+        loss.mean().backward()
+        opt.step()
+        flows.append(float(parts["flow"].detach().mean()))
+    assert flows[-1] < 0.5 * flows[0], flows[::10]
+    assert_legal_chains(model.sample_placement(cond, 2), model.dictionary.integer_widths().round(), [16] * 12)

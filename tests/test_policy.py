@@ -84,11 +84,15 @@ def test_config_defaults_and_delta_indices():
 
 def test_model_options_reach_the_model():
     """The policy's flow and residual switches are the SFMModel's, not just config fields."""
-    for kw in (dict(), dict(residual=True, detach_target=True, time_tokens=True, placement="tiling")):
+    changed = dict(
+        residual=True, detach_target=True, time_tokens=True, placement="tiling", flow_output="posterior"
+    )
+    for kw in (dict(), changed):
         model = make_policy(**kw).model
         for name in ("residual", "detach_target", "time_tokens"):
             assert getattr(model.config, name) == kw.get(name, False), name
         assert model.config.placement == kw.get("placement", "encoder")
+        assert model.config.flow_output == kw.get("flow_output", "velocity")
         assert (model.placement is None) == (kw.get("placement") == "tiling"), "tiling learns no encoder"
 
 
@@ -98,6 +102,8 @@ def test_model_options_reach_the_model():
         (dict(n_action_steps=17), "n_action_steps"),
         (dict(max_atom_len=20), "max_atom_len"),
         (dict(action_frame="x"), "action_frame"),
+        (dict(flow_output="x"), "flow_output must be one of"),
+        (dict(flow_output="posterior", sampler="heun"), "sampler='euler' only"),
         (dict(placement="table"), "placement"),
     ],
 )
@@ -230,9 +236,12 @@ def test_sample_temperature_zero_gives_the_deterministic_chunk_every_time():
         make_policy(sample_temperature=-1.0)
 
 
-@pytest.mark.parametrize("time_tokens, placement", [(False, "encoder"), (True, "encoder"), (False, "tiling")])
-def test_save_and_load_give_identical_actions(tmp_path, time_tokens, placement):
-    policy = make_policy(time_tokens=time_tokens, placement=placement)
+@pytest.mark.parametrize(
+    "time_tokens, placement, flow_output",
+    [(False, "encoder", "velocity"), (True, "encoder", "velocity"), (False, "tiling", "posterior")],
+)
+def test_save_and_load_give_identical_actions(tmp_path, time_tokens, placement, flow_output):
+    policy = make_policy(time_tokens=time_tokens, placement=placement, flow_output=flow_output)
     policy.train()
     policy.forward(train_batch())  # seeds the atoms
     policy.eval()
@@ -243,6 +252,7 @@ def test_save_and_load_give_identical_actions(tmp_path, time_tokens, placement):
         placement == "tiling"
     )
     assert (loaded.model.velocity.step_head is not None) == time_tokens
+    assert loaded.model.config.flow_output == flow_output
     obs = observation(train_batch(seed=1))
     for noise in (torch.zeros(4, 8, 8), torch.randn(4, 8, 8, generator=torch.Generator().manual_seed(3))):
         torch.testing.assert_close(

@@ -9,6 +9,8 @@ from lerobot.optim.optimizers import AdamWConfig
 from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
+from lerobot_sfm.model import FLOW_OUTPUTS
+
 ACTION_FRAMES = ("relative", "displacement", "absolute")
 PLACEMENTS = ("encoder", "tiling")
 
@@ -57,6 +59,10 @@ class SFMConfig(PreTrainedConfig):
             std (0: the deterministic chunk, ``Z_0 = 0``, every time). Default 1.0.
         time_tokens: give the flow's velocity network one token per chunk step beside its atom
             tokens (``SFMModelConfig.time_tokens``). Default False.
+        flow_output: ``"velocity"``, the flow's network regresses the velocity (METHOD's objective);
+            ``"posterior"``, it gives per-step logits over which atom starts there (or none), trained
+            with cross-entropy, and the velocity follows from their softmax
+            (``SFMModelConfig.flow_output``; needs ``sampler="euler"``). Default ``"velocity"``.
         residual: add a small learned correction (context-conditioned conv net) to the composed
             chunk, for precision finer than the atoms; the events stay readable in ``last_events``.
             Default False (the chunk is the atoms' columns verbatim).
@@ -115,6 +121,7 @@ class SFMConfig(PreTrainedConfig):
     sampler: str = "euler"
     sample_temperature: float = 1.0
     time_tokens: bool = False
+    flow_output: str = "velocity"
     residual: bool = False
     detach_target: bool = False
     init_atoms_from_data: bool = True
@@ -167,6 +174,13 @@ class SFMConfig(PreTrainedConfig):
             raise ValueError(
                 f"placement must be one of {PLACEMENTS}, got {self.placement!r} (a per-trajectory table "
                 f"cannot follow a dataset of chunks)"
+            )
+        if self.flow_output not in FLOW_OUTPUTS:
+            raise ValueError(f"flow_output must be one of {FLOW_OUTPUTS}, got {self.flow_output!r}")
+        if self.flow_output == "posterior" and self.sampler != "euler":
+            raise ValueError(
+                f"flow_output='posterior' samples with sampler='euler' only (got {self.sampler!r}): its "
+                "velocity is undefined at t = 1, where Heun's last corrector evaluates it"
             )
         if self.action_frame not in ACTION_FRAMES:
             raise ValueError(f"action_frame must be one of {ACTION_FRAMES}, got {self.action_frame!r}")

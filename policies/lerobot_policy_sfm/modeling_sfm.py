@@ -90,6 +90,7 @@ class SFMPolicy(PreTrainedPolicy):
                 sample_steps=config.sample_steps,
                 sampler=config.sampler,
                 time_tokens=config.time_tokens,
+                flow_output=config.flow_output,
                 residual=config.residual,
                 detach_target=config.detach_target,
                 energy=config.energy_weights,
