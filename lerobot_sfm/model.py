@@ -5,7 +5,9 @@
 ``R_dec`` is the placement the dictionary side infers for the trajectory (straight-through
 Bernoulli over the placement encoder's logits, the paper's per-trajectory table, or the exact
 least-energy tiling by dynamic programming, which has no parameters), ``R_flow`` the
-flow's endpoint estimate. Sampling integrates the flow from noise, thresholds at 0.5 (the tiling
+flow's endpoint estimate. With ``flow_output="posterior"`` the middle term is the cross-entropy of
+the network's per-step onset distribution against ``R_dec`` (the velocity then follows from that
+distribution). Sampling integrates the flow from noise, thresholds at 0.5 (the tiling
 takes the nearest chain of events instead) and synthesises the trajectory from the dictionary:
 every step of the output is a step of an atom.
 """
@@ -75,8 +77,9 @@ class SFMModelConfig:
             over "atom j starts here" and "no onset" (fixed at 0); their softmax is the posterior
             mean ``E[R | Z_t]`` of a placement with at most one event a step, and the velocity is
             ``(E[R | Z_t] - Z_t) / (1 - t)``, the same flow. Trained with cross-entropy on the
-            target's onsets (variational flow matching, Eijkelboom et al. 2024): a 64-way choice a
-            step learns far faster than 64 regressed velocities (``docs/benchmarks.md``).
+            target's onsets (variational flow matching, Eijkelboom et al. 2024). Measured
+            (``docs/benchmarks.md``): its endpoint explains PushT's 16-step chunks better, but it
+            closes the loop no better there and generates B5's 100-step paths worse; hence off.
         residual: add a small learned correction to the synthesis (METHOD's precision lever; off
             by default, so that every generated step is an atom's column verbatim).
         energy: weights of the legality energy.
