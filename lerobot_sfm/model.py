@@ -156,10 +156,14 @@ def check_finite(name: str, value: Tensor) -> None:
         raise ValueError(f"{name} holds NaN or inf (first at index {bad}); clean or drop those samples")
 
 
+def with_no_onset(logits: Tensor) -> Tensor:
+    """``(B, M, L)`` onset logits to ``(B, M + 1, L)``: the ``M`` atoms, then "no onset" at logit 0."""
+    return torch.cat([logits, torch.zeros_like(logits[:, :1])], 1)
+
+
 def onset_posterior(logits: Tensor) -> Tensor:
-    """``(B, M, L)`` onset logits to ``E[R | Z_t]``: a softmax over the ``M`` atoms and "no onset"
-    (logit 0) at every step, of which the ``M`` atom rows are kept."""
-    return torch.cat([logits, torch.zeros_like(logits[:, :1])], 1).softmax(1)[:, :-1]
+    """``E[R | Z_t]`` ``(B, M, L)``: the softmax of :func:`with_no_onset` at every step, atom rows kept."""
+    return with_no_onset(logits).softmax(1)[:, :-1]
 
 
 def onset_cross_entropy(logits: Tensor, target: Tensor, steps: Tensor) -> Tensor:
@@ -171,7 +175,7 @@ def onset_cross_entropy(logits: Tensor, target: Tensor, steps: Tensor) -> Tensor
     it does within 30 steps). The dictionary side still meets the flow through ``beta * Psi(R_flow)``.
     """
     target = target.detach()
-    log_p = torch.cat([logits, torch.zeros_like(logits[:, :1])], 1).log_softmax(1)
+    log_p = with_no_onset(logits).log_softmax(1)
     none = (1 - target.sum(1, keepdim=True)).clamp(min=0)
     nll = -(torch.cat([target, none], 1) * log_p).sum(1)
     return (nll * steps).sum(1)

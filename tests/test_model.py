@@ -354,11 +354,12 @@ def test_posterior_output_is_the_same_flow_with_its_velocity_from_the_onset_post
     h = model.encode_context(cond)
     logits = model.flow_head(z, t, h)
     p = torch.softmax(torch.cat([logits, torch.zeros(6, 1, 16)], 1), 1)
-    assert torch.allclose(p.sum(1), torch.ones(6, 16)), "atoms and 'no onset' share each step"
     v = model.velocity_field(z, t, h)
     torch.testing.assert_close(v, (p[:, :8] - z) / (1 - t).view(-1, 1, 1))
     # so the endpoint R_flow = Z_t + (1 - t) v is the posterior, and Euler's last step lands on it
-    torch.testing.assert_close(z + (1 - t).view(-1, 1, 1) * v, p[:, :8])
+    r_flow = z + (1 - t).view(-1, 1, 1) * v
+    torch.testing.assert_close(r_flow, p[:, :8])
+    assert (r_flow >= 0).all() and (r_flow.sum(1) < 1).all(), "atoms share each step with 'no onset'"
     with pytest.raises(ValueError, match="sampler='heun' needs flow_output='velocity'"):
         small_model(flow_output="posterior", sampler="heun")
     with pytest.raises(ValueError, match="flow_output must be one of"):
@@ -372,7 +373,7 @@ def test_posterior_output_learns_which_atom_starts_where():
     model = small_model(placement="tiling", flow_output="posterior")
     x, cond = batch()
     model.dictionary.init_from_segments(x)
-    opt = torch.optim.Adam(model.parameters(), lr=1e-2)
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)  # 1e-2 diverges on some seeds
     flows = []
     for step in range(60):
         loss, parts = model.loss(x, cond=cond)
@@ -385,5 +386,5 @@ def test_posterior_output_learns_which_atom_starts_where():
         loss.mean().backward()
         opt.step()
         flows.append(float(parts["flow"].detach().mean()))
-    assert flows[-1] < 0.5 * flows[0], flows[::10]
+    assert sum(flows[-10:]) / 10 < 0.5 * flows[0], flows[::10]
     assert_legal_chains(model.sample_placement(cond, 2), model.dictionary.integer_widths().round(), [16] * 12)
