@@ -37,7 +37,10 @@ from .placement import (
 from .primitives import PrimitiveDictionary
 
 PLACEMENTS = ("encoder", "table", "tiling")
-FLOW_OUTPUTS = ("velocity", "posterior")
+FLOW_OUTPUTS = ("velocity", "posterior", "endpoint")
+# smallest 1 - t by which an endpoint-parameterised velocity (E[R | Z_t] - Z_t) / (1 - t) is divided:
+# the loss stays bounded near t = 1 (as in Li & He 2025), and Euler (t <= 1 - 1/steps) never reaches it
+MIN_REMAINING = 0.05
 
 
 @dataclass
@@ -80,6 +83,10 @@ class SFMModelConfig:
             target's onsets (variational flow matching, Eijkelboom et al. 2024). Measured
             (``docs/benchmarks.md``): its endpoint explains PushT's 16-step chunks better, but it
             closes the loop no better there and generates B5's 100-step paths worse; hence off.
+            ``"endpoint"``: the clean placement ``R_hat`` itself, the velocity ``(R_hat - Z_t) / (1 -
+            t)`` and the loss METHOD's velocity regression on it (Li & He 2025's x-prediction): the
+            network need not carry the noise ``Z_t`` of a whole onset row (``L`` values) through its
+            ``dim``-wide token to give it back, which a velocity head must do when ``L > dim``.
         residual: add a small learned correction to the synthesis (METHOD's precision lever; off
             by default, so that every generated step is an atom's column verbatim).
         energy: weights of the legality energy.
@@ -137,10 +144,11 @@ class SFMModelConfig:
             raise ValueError(f"sampler must be 'euler' or 'heun', got {self.sampler!r}")
         if self.flow_output not in FLOW_OUTPUTS:
             raise ValueError(f"flow_output must be one of {FLOW_OUTPUTS}, got {self.flow_output!r}")
-        if self.flow_output == "posterior" and self.sampler == "heun":
+        if self.flow_output != "velocity" and self.sampler == "heun":
             raise ValueError(
                 "sampler='heun' needs flow_output='velocity': Heun's last corrector evaluates the field at "
-                "t = 1, where the posterior's velocity (E[R | Z_t] - Z_t) / (1 - t) is undefined; use 'euler'"
+                f"t = 1, where the {self.flow_output}'s velocity (E[R | Z_t] - Z_t) / (1 - t) is undefined; "
+                "use 'euler'"
             )
         if self.dim % self.heads:
             raise ValueError(f"dim ({self.dim}) must be divisible by heads ({self.heads})")
@@ -479,10 +487,16 @@ class SFMModel(nn.Module):
         valid_len: Tensor | None = None,
     ) -> Tensor:
         """``dZ/dt`` at ``(z, t)``; with ``flow_output="posterior"``, ``(E[R | Z_t] - Z_t) / (1 - t)``."""
-        out = self.flow_head(z, t, h, drop, valid_len)
-        if self.config.flow_output == "velocity":
+        return self.velocity_from(self.flow_head(z, t, h, drop, valid_len), z, t)
+
+    def velocity_from(self, out: Tensor, z: Tensor, t: Tensor) -> Tensor:
+        """``dZ/dt`` from the network's raw output: itself, or ``(E[R | Z_t] - Z_t) / (1 - t)`` where
+        the output gives ``E[R | Z_t]`` (a softmax of it for ``"posterior"``, itself for ``"endpoint"``)."""
+        kind = self.config.flow_output
+        if kind == "velocity":
             return out
-        return (onset_posterior(out) - z) / (1 - t).clamp(min=1e-3).view(-1, 1, 1)
+        r_hat = onset_posterior(out) if kind == "posterior" else out
+        return (r_hat - z) / (1 - t).clamp(min=MIN_REMAINING).view(-1, 1, 1)
 
     def flow_head(
         self,
@@ -492,7 +506,7 @@ class SFMModel(nn.Module):
         drop: Tensor | None = None,
         valid_len: Tensor | None = None,
     ) -> Tensor:
-        """The velocity network's raw ``(B, M, L)`` output: velocities, or onset logits (``flow_output``)."""
+        """The velocity network's raw ``(B, M, L)`` output: velocities, onset logits or endpoints (``flow_output``)."""
         d = self.dictionary
         return self.velocity(z, t, d.soft_widths(), d.effective_atoms(), h, drop, valid_len)
 
@@ -527,12 +541,13 @@ class SFMModel(nn.Module):
         drop = torch.rand(b, device=x.device) < c.p_uncond if h is not None else None
         valid_len = onsets.sum((1, 2))
         out = self.flow_head(z_t, t, h, drop, valid_len)
-        if c.flow_output == "velocity":
-            fm = ((out - v_target) ** 2 * onsets).sum((1, 2)) / (c.num_atoms * valid_len.clamp(min=1))
-            r_end = endpoint(z_t, t, out)
-        else:  # endpoint(z_t, t, velocity) is the posterior itself
+        if c.flow_output == "posterior":  # endpoint(z_t, t, velocity) is the posterior itself
             fm = onset_cross_entropy(out, target, onsets[:, 0]) / valid_len.clamp(min=1)
             r_end = onset_posterior(out)
+        else:
+            v = self.velocity_from(out, z_t, t)
+            fm = ((v - v_target) ** 2 * onsets).sum((1, 2)) / (c.num_atoms * valid_len.clamp(min=1))
+            r_end = endpoint(z_t, t, out) if c.flow_output == "velocity" else out
         r_flow = one_per_onset(binarize(r_end) * onsets, r_end)
         psi_flow, _, _ = self.energy(x, valid, r_flow)
         loss = psi_dec + fm + c.beta * psi_flow

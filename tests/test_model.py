@@ -2,6 +2,7 @@
 
 import pytest
 import torch
+from torch import nn
 
 from lerobot_sfm.model import SFMModel, SFMModelConfig
 from lerobot_sfm.placement import best_chain
@@ -366,15 +367,44 @@ def test_posterior_output_is_the_same_flow_with_its_velocity_from_the_onset_post
         small_model(flow_output="logits")
 
 
-def test_posterior_output_learns_which_atom_starts_where():
-    """Trained on the tiling's chains, the cross-entropy falls, the dictionary still learns (the
-    flow's loss does not reach it: its target is detached) and samples are legal chains."""
+def test_endpoint_output_is_the_same_flow_with_its_velocity_from_the_predicted_endpoint():
     torch.manual_seed(0)
-    model = small_model(placement="tiling", flow_output="posterior")
+    model = small_model(placement="tiling", flow_output="endpoint")
+    x, cond = batch()
+    model.dictionary.init_from_segments(x)
+    with torch.no_grad():  # a non-trivial head, so the check below can fail
+        model.velocity.head.weight.normal_(0, 0.5)
+        model.velocity.head.bias.normal_(0, 0.5)
+    z, t = torch.randn(6, 8, 16), 0.9 * torch.rand(6)
+    h = model.encode_context(cond)
+    r_hat = model.flow_head(z, t, h)
+    v = model.velocity_field(z, t, h)
+    torch.testing.assert_close(v, (r_hat - z) / (1 - t).view(-1, 1, 1))
+    torch.testing.assert_close(z + (1 - t).view(-1, 1, 1) * v, r_hat)
+    # near t = 1 the division is bounded (the loss weighs 1 - t >= 0.05), and stays finite at t = 1
+    v1 = model.velocity_field(z, torch.ones(6), h)
+    torch.testing.assert_close(v1, (model.flow_head(z, torch.ones(6), h) - z) / 0.05)
+    with pytest.raises(ValueError, match="sampler='heun' needs flow_output='velocity'"):
+        small_model(flow_output="endpoint", sampler="heun")
+
+
+@pytest.mark.parametrize("flow_output", ["posterior", "endpoint"])
+def test_endpoint_parameterised_flows_learn_which_atom_starts_where(flow_output):
+    """Trained on the tiling's chains, the flow's loss (cross-entropy, or the velocity regression
+    through the predicted endpoint) falls, the dictionary still learns (the flow's loss does not
+    reach it: the tiling's chains are constants) and samples are legal chains."""
+    torch.manual_seed(0)
+    model = small_model(placement="tiling", flow_output=flow_output)
     x, cond = batch()
     model.dictionary.init_from_segments(x)
     opt = torch.optim.Adam(model.parameters(), lr=3e-3)  # 1e-2 diverges on some seeds
-    flows = []
+
+    def flow_loss() -> float:  # on the same noise and times each call: one batch's t is too noisy
+        with torch.no_grad(), torch.random.fork_rng():
+            torch.manual_seed(1)
+            return sum(float(model.loss(x, cond=cond)[1]["flow"].mean()) for _ in range(8)) / 8
+
+    before = flow_loss()
     for step in range(60):
         loss, parts = model.loss(x, cond=cond)
         opt.zero_grad()
@@ -384,7 +414,8 @@ def test_posterior_output_learns_which_atom_starts_where():
             assert float(model.velocity.head.weight.grad.abs().sum()) > 0
             opt.zero_grad()
         loss.mean().backward()
+        nn.utils.clip_grad_norm_(model.parameters(), 1.0)  # as lerobot_sfm.train.fit and the policy do
         opt.step()
-        flows.append(float(parts["flow"].detach().mean()))
-    assert sum(flows[-10:]) / 10 < 0.5 * flows[0], flows[::10]
+    after = flow_loss()
+    assert after < 0.5 * before, (before, after)
     assert_legal_chains(model.sample_placement(cond, 2), model.dictionary.integer_widths().round(), [16] * 12)

@@ -104,6 +104,7 @@ def test_model_options_reach_the_model():
         (dict(action_frame="x"), "action_frame"),
         (dict(flow_output="x"), "flow_output must be one of"),
         (dict(flow_output="posterior", sampler="heun"), "sampler='euler' only"),
+        (dict(flow_output="endpoint", sampler="heun"), "sampler='euler' only"),
         (dict(placement="table"), "placement"),
     ],
 )
@@ -238,7 +239,12 @@ def test_sample_temperature_zero_gives_the_deterministic_chunk_every_time():
 
 @pytest.mark.parametrize(
     "time_tokens, placement, flow_output",
-    [(False, "encoder", "velocity"), (True, "encoder", "velocity"), (False, "tiling", "posterior")],
+    [
+        (False, "encoder", "velocity"),
+        (True, "encoder", "velocity"),
+        (False, "tiling", "posterior"),
+        (False, "tiling", "endpoint"),
+    ],
 )
 def test_save_and_load_give_identical_actions(tmp_path, time_tokens, placement, flow_output):
     policy = make_policy(time_tokens=time_tokens, placement=placement, flow_output=flow_output)

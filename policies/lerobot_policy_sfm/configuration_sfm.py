@@ -177,9 +177,9 @@ class SFMConfig(PreTrainedConfig):
             )
         if self.flow_output not in FLOW_OUTPUTS:
             raise ValueError(f"flow_output must be one of {FLOW_OUTPUTS}, got {self.flow_output!r}")
-        if self.flow_output == "posterior" and self.sampler != "euler":
+        if self.flow_output != "velocity" and self.sampler != "euler":
             raise ValueError(
-                f"flow_output='posterior' samples with sampler='euler' only (got {self.sampler!r}): its "
+                f"flow_output={self.flow_output!r} samples with sampler='euler' only (got {self.sampler!r}): its "
                 "velocity is undefined at t = 1, where Heun's last corrector evaluates it"
             )
         if self.action_frame not in ACTION_FRAMES:
