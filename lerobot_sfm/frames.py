@@ -92,3 +92,15 @@ def from_start_displacements(y: Tensor, origin: Tensor, scales: tuple[float, flo
     """The inverse of :func:`to_start_displacements`: ``(..., C, T)`` back to positions."""
     start = origin[..., None] + y[..., :1] * scales[0]
     return start + torch.cat([torch.zeros_like(y[..., :1]), y[..., 1:] * scales[1]], -1).cumsum(-1)
+
+
+def reverse_prefixes(x: Tensor, lengths: Tensor) -> Tensor:
+    """``(N, C, T)`` with each row's first ``lengths[i]`` steps in reverse order, the rest as they are.
+
+    Its own inverse. With it the start-displacement frame of a reversed path is a goal frame: step 0
+    holds where the path ends, every later step the motion that led there, read backwards.
+    """
+    steps = torch.arange(x.shape[-1], device=x.device)[None]
+    n = lengths.to(steps.dtype)[:, None]
+    index = torch.where(steps < n, n - 1 - steps, steps)
+    return x.gather(-1, index[:, None].expand_as(x))

@@ -53,7 +53,12 @@ from torch import Tensor
 
 from lerobot_sfm import viz
 from lerobot_sfm.dense import DenseFlowConfig, DenseFlowModel
-from lerobot_sfm.frames import from_start_displacements, start_displacement_scales, to_start_displacements
+from lerobot_sfm.frames import (
+    from_start_displacements,
+    reverse_prefixes,
+    start_displacement_scales,
+    to_start_displacements,
+)
 from lerobot_sfm.metrics import histogram_edges, jsd, occupancy_histogram
 from lerobot_sfm.model import SFMModel, SFMModelConfig
 from lerobot_sfm.train import fit
@@ -68,9 +73,11 @@ SFM_VARIANTS = {
     "sfm-detached": {"detach_target": True},
     "sfm-tiling": {"placement": "tiling"},
     "sfm-tiling-posterior": {"placement": "tiling", "flow_output": "posterior"},
+    "sfm-tiling-time-tokens": {"placement": "tiling", "time_tokens": True},
+    "sfm-tiling-endpoint": {"placement": "tiling", "flow_output": "endpoint"},
 }
 METHODS = (*SFM_VARIANTS, "dense")
-FRAMES = ("displacement", "absolute")
+FRAMES = ("displacement", "absolute", "goal")
 # the LASA demo's sizes: on 100-step LASA trajectories an sfm step takes about 0.4 s on one busy core
 # (M = 64, K = 16 about 1.4 s), so the default run trains sfm in about 15 min and dense in about 1
 MODEL = {"num_atoms": 32, "max_atom_len": 8, "dim": 64, "depth": 2}
@@ -152,8 +159,8 @@ def build(method: str, channels: int, length: int, frame: str, args):
             sizes[key] = getattr(args, key)
     sizes["max_atom_len"] = min(sizes["max_atom_len"], length)
     if method in SFM_VARIANTS:
-        # step 0 of the displacement frame is the start: an error there moves all the path's positions
-        start = float(length) if frame == "displacement" else 1.0
+        # step 0 of a displacement frame (start or end) anchors the path: an error there moves all of it
+        start = 1.0 if frame == "absolute" else float(length)
         return SFMModel(
             SFMModelConfig(
                 channels=channels,
@@ -185,7 +192,11 @@ def train(model, y: Tensor, valid: Tensor, args, progress: bool) -> float:
 
 
 class Frame:
-    """One of ``FRAMES`` fitted to the real trajectories: to the model frame and back."""
+    """One of ``FRAMES`` fitted to the real trajectories: to the model frame and back.
+
+    ``goal`` is the displacement frame of each path read backwards (``reverse_prefixes``): step 0
+    holds the end, so an error in the generated motion moves the start, not where the path goes.
+    """
 
     def __init__(self, name: str, x: Tensor, valid: Tensor) -> None:
         self.name = name
@@ -194,17 +205,22 @@ class Frame:
         if name == "absolute":
             self.scales = (float((points - self.mean).pow(2).mean().sqrt().clamp(min=1e-8)),)
         else:
-            self.scales = start_displacement_scales(x, valid, self.mean)
+            self.scales = start_displacement_scales(self.ordered(x, valid.sum(-1)), valid, self.mean)
+
+    def ordered(self, x: Tensor, lengths: Tensor) -> Tensor:
+        """Steps in the frame's order: reversed within each length for ``goal``, else as they are."""
+        return reverse_prefixes(x, lengths) if self.name == "goal" else x
 
     def to_model(self, x: Tensor, valid: Tensor) -> Tensor:
         if self.name == "absolute":
             return ((x - self.mean[:, None]) / self.scales[0]) * valid[:, None]
-        return to_start_displacements(x, valid, self.mean, self.scales)
+        return to_start_displacements(self.ordered(x, valid.sum(-1)), valid, self.mean, self.scales)
 
-    def to_physical(self, y: Tensor) -> Tensor:
+    def to_physical(self, y: Tensor, lengths: Tensor) -> Tensor:
+        """``(N, C, L)`` model-frame trajectories of the given lengths back to positions."""
         if self.name == "absolute":
             return y * self.scales[0] + self.mean[:, None]
-        return from_start_displacements(y, self.mean, self.scales)
+        return self.ordered(from_start_displacements(y, self.mean, self.scales), lengths)
 
 
 @torch.no_grad()
@@ -212,7 +228,7 @@ def generate(model, lengths: Tensor, frame: Frame) -> list[Tensor]:
     """Unconditional trajectories of the given lengths, cropped and back in physical units."""
     model.eval()
     y = model.generate(None, len(lengths), batch_size=1, valid_len=lengths.float())[0]  # (n, C, L)
-    return crop(frame.to_physical(y), lengths)
+    return crop(frame.to_physical(y, lengths), lengths)
 
 
 def crop(x: Tensor, lengths: Tensor) -> list[Tensor]:
@@ -230,7 +246,7 @@ def reconstruct(model: SFMModel, x: Tensor, valid: Tensor, frame: Frame) -> list
     """
     model.eval()
     y_hat = model.decode(model.infer_placement(frame.to_model(x, valid), valid, sample=False))
-    return crop(frame.to_physical(y_hat), valid.sum(-1))
+    return crop(frame.to_physical(y_hat, valid.sum(-1)), valid.sum(-1))
 
 
 def table(rows: list[dict], fractions: list[float], counts: list[int], draws: int) -> str:
@@ -265,7 +281,7 @@ def main(argv: list[str] | None = None) -> dict:
         "--methods", nargs="+", choices=METHODS, default=["sfm", "dense"], help="the sfm variants: opt in"
     )
     parser.add_argument(
-        "--frames", nargs="+", choices=FRAMES, default=list(FRAMES), help="each method is trained in each"
+        "--frames", nargs="+", choices=FRAMES, default=list(FRAMES[:2]), help="each method is trained in each"
     )
     add_model_args(parser, batch_size=32)
     parser.add_argument("--bins", type=int, default=16, help="histogram bins per axis")
@@ -362,6 +378,7 @@ def main(argv: list[str] | None = None) -> dict:
         "frames": {
             "absolute": "position centred on the data mean, divided by one RMS scale",
             "displacement": "step 0 the start minus the data mean, then per-step motion; one RMS scale each",
+            "goal": "the displacement frame of the path read backwards: step 0 the end, then the motion",
         },
         "scales": {name: frame.scales for name, frame in frames.items()},
         "fractions": list(FRACTIONS),

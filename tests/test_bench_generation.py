@@ -124,11 +124,27 @@ def test_b5_sfm_variants_build_the_options_they_name():
         assert model.config.placement == options.get("placement", "encoder"), method
         assert model.config.energy.start == 20.0, "displacement: step 0 (the start) weighs the length"
         assert b5.build(method, 2, 20, "absolute", sizes).config.energy.start == 1.0
+        assert b5.build(method, 2, 20, "goal", sizes).config.energy.start == 20.0, "goal: step 0 the end"
         assert model.config.time_tokens == options.get("time_tokens", False), method
         assert model.config.residual == options.get("residual", False), method
         assert model.config.detach_target == options.get("detach_target", False), method
         assert model.config.flow_output == options.get("flow_output", "velocity"), method
         assert (model.residual is not None) == model.config.residual, method
+
+
+@pytest.mark.parametrize("name", ["displacement", "absolute", "goal"])
+def test_b5_frames_round_trip_trajectories_of_different_lengths(name):
+    b5 = script("bench_unconditional")
+    x = torch.randn(3, 2, 12).cumsum(-1) + torch.tensor([30.0, -10.0])[:, None]
+    valid = torch.ones(3, 12, dtype=torch.bool)
+    valid[1, 8:] = False
+    x = x * valid[:, None]
+    frame = b5.Frame(name, x, valid)
+    y = frame.to_model(x, valid)
+    back = frame.to_physical(y, valid.sum(-1))
+    torch.testing.assert_close(back * valid[:, None], x, rtol=1e-5, atol=1e-4)
+    if name == "goal":  # step 0 holds each path's end, in the start's units
+        torch.testing.assert_close(y[1, :, 0], (x[1, :, 7] - frame.mean) / frame.scales[0])
 
 
 def test_jsd_histogram_known_answers():

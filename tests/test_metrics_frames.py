@@ -11,6 +11,7 @@ from lerobot_sfm.frames import (
     frame_scale,
     from_frame,
     from_start_displacements,
+    reverse_prefixes,
     rotate_plane,
     start_displacement_scales,
     to_frame,
@@ -98,6 +99,15 @@ def test_start_displacements_round_trip_padded_trajectories_with_a_scale_each():
     y[0, :, 5] = 0
     held = from_start_displacements(y, origin, scales)
     torch.testing.assert_close(held[0, :, 5], held[0, :, 4])
+
+
+def test_reverse_prefixes_reverses_each_length_and_undoes_itself():
+    x = torch.arange(12.0).reshape(2, 1, 6)
+    lengths = torch.tensor([6, 4])
+    flipped = reverse_prefixes(x, lengths)
+    assert flipped[0, 0].tolist() == [5.0, 4.0, 3.0, 2.0, 1.0, 0.0]
+    assert flipped[1, 0].tolist() == [9.0, 8.0, 7.0, 6.0, 10.0, 11.0], "padding stays where it is"
+    assert torch.equal(reverse_prefixes(flipped, lengths), x)
 
 
 def test_constant_velocity_extends_the_last_step():
