@@ -61,8 +61,9 @@ class SFMConfig(PreTrainedConfig):
             tokens (``SFMModelConfig.time_tokens``). Default False.
         flow_output: ``"velocity"``, the flow's network regresses the velocity (METHOD's objective);
             ``"posterior"``, it gives per-step logits over which atom starts there (or none), trained
-            with cross-entropy, and the velocity follows from their softmax
-            (``SFMModelConfig.flow_output``; needs ``sampler="euler"``). Default ``"velocity"``.
+            with cross-entropy, and the velocity follows from their softmax; ``"endpoint"``, it gives
+            the clean placement and the velocity follows from it, regressed as ``"velocity"`` is
+            (``SFMModelConfig.flow_output``; both need ``sampler="euler"``). Default ``"velocity"``.
         residual: add a small learned correction (context-conditioned conv net) to the composed
             chunk, for precision finer than the atoms; the events stay readable in ``last_events``.
             Default False (the chunk is the atoms' columns verbatim).
