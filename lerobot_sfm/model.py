@@ -87,6 +87,9 @@ class SFMModelConfig:
             t)`` and the loss METHOD's velocity regression on it (Li & He 2025's x-prediction): the
             network need not carry the noise ``Z_t`` of a whole onset row (``L`` values) through its
             ``dim``-wide token to give it back, which a velocity head must do when ``L > dim``.
+            Measured (``docs/benchmarks.md``): on B5's 100-step paths level with the velocity in
+            the forward displacement frame and better in the goal frame; on PushT's chunks (``L =
+            16``) worse; hence off.
         residual: add a small learned correction to the synthesis (METHOD's precision lever; off
             by default, so that every generated step is an atom's column verbatim).
         energy: weights of the legality energy.
@@ -486,7 +489,7 @@ class SFMModel(nn.Module):
         drop: Tensor | None = None,
         valid_len: Tensor | None = None,
     ) -> Tensor:
-        """``dZ/dt`` at ``(z, t)``; with ``flow_output="posterior"``, ``(E[R | Z_t] - Z_t) / (1 - t)``."""
+        """``dZ/dt`` at ``(z, t)``: the network's output, or the velocity its endpoint implies."""
         return self.velocity_from(self.flow_head(z, t, h, drop, valid_len), z, t)
 
     def velocity_from(self, out: Tensor, z: Tensor, t: Tensor) -> Tensor:

@@ -15,13 +15,16 @@ only shape (an anchored frame would hand it the start point). Each method is tra
 ``displacement`` (step 0 is the start relative to that mean, every later step the per-step motion,
 each with its own RMS scale; ``lerobot_sfm.frames.to_start_displacements``): there atoms are
 translation-invariant pieces of motion, and a step no event covers stands still instead of jumping
-to the origin. The methods, sfm (``SFMModel``; ``sfm-time-tokens`` adds one flow token per time
+to the origin. ``--frames goal`` adds the displacement frame of each path read backwards (step 0
+its end: for demonstrations that reach a common goal, an error in a generated motion then moves
+the start, not the end). The methods, sfm (``SFMModel``; ``sfm-time-tokens`` adds one flow token per time
 step beside the atom tokens, ``SFMModelConfig.time_tokens``; ``sfm-residual`` adds the learned
 correction on top of the synthesis, ``SFMModelConfig.residual``; ``sfm-detached`` stops the flow's
 gradient at its target, ``SFMModelConfig.detach_target``; ``sfm-tiling`` infers placements by
 exact dynamic programming instead of the encoder, ``placement="tiling"``; ``sfm-tiling-posterior``
 has the flow's network give per-step onset logits trained by cross-entropy,
-``flow_output="posterior"``) and the
+``flow_output="posterior"``; ``sfm-tiling-endpoint`` has it give the clean placement,
+``flow_output="endpoint"``; ``sfm-tiling-time-tokens`` is the tiling with ``time_tokens``) and the
 dense ablation (``DenseFlowModel``, the same flow network on coordinates, no primitives), are
 trained on the same data with the same steps, batch and learning rate, then generate ``n =
 round(f * N)`` trajectories for each fraction ``f`` in 5 %, 10 % and 20 % of the dataset's size
