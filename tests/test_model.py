@@ -343,16 +343,21 @@ def test_tiling_model_samples_legal_chains_that_follow_the_flow():
     assert torch.equal(best_chain(1 - 2 * z1, torch.ones(1, 16, dtype=torch.bool), widths), chain)
 
 
-def test_posterior_output_is_the_same_flow_with_its_velocity_from_the_onset_posterior():
+def tiling_model_with_a_random_head(flow_output: str):
+    """A tiling model whose network output is not zero (so identities checked on it can fail), and
+    a point ``(z, t, h)`` with ``t < 0.9`` (the velocity's ``1 - t`` clamp is not reached)."""
     torch.manual_seed(0)
-    model = small_model(placement="tiling", flow_output="posterior")
+    model = small_model(placement="tiling", flow_output=flow_output)
     x, cond = batch()
     model.dictionary.init_from_segments(x)
-    with torch.no_grad():  # a non-trivial head, so the check below can fail
+    with torch.no_grad():
         model.velocity.head.weight.normal_(0, 0.5)
         model.velocity.head.bias.normal_(0, 0.5)
-    z, t = torch.randn(6, 8, 16), torch.rand(6)
-    h = model.encode_context(cond)
+    return model, torch.randn(6, 8, 16), 0.9 * torch.rand(6), model.encode_context(cond)
+
+
+def test_posterior_output_is_the_same_flow_with_its_velocity_from_the_onset_posterior():
+    model, z, t, h = tiling_model_with_a_random_head("posterior")
     logits = model.flow_head(z, t, h)
     p = torch.softmax(torch.cat([logits, torch.zeros(6, 1, 16)], 1), 1)
     v = model.velocity_field(z, t, h)
@@ -368,15 +373,7 @@ def test_posterior_output_is_the_same_flow_with_its_velocity_from_the_onset_post
 
 
 def test_endpoint_output_is_the_same_flow_with_its_velocity_from_the_predicted_endpoint():
-    torch.manual_seed(0)
-    model = small_model(placement="tiling", flow_output="endpoint")
-    x, cond = batch()
-    model.dictionary.init_from_segments(x)
-    with torch.no_grad():  # a non-trivial head, so the check below can fail
-        model.velocity.head.weight.normal_(0, 0.5)
-        model.velocity.head.bias.normal_(0, 0.5)
-    z, t = torch.randn(6, 8, 16), 0.9 * torch.rand(6)
-    h = model.encode_context(cond)
+    model, z, t, h = tiling_model_with_a_random_head("endpoint")
     r_hat = model.flow_head(z, t, h)
     v = model.velocity_field(z, t, h)
     torch.testing.assert_close(v, (r_hat - z) / (1 - t).view(-1, 1, 1))
