@@ -7,7 +7,8 @@ Bernoulli over the placement encoder's logits, the paper's per-trajectory table,
 least-energy tiling by dynamic programming, which has no parameters), ``R_flow`` the
 flow's endpoint estimate. With ``flow_output="posterior"`` the middle term is the cross-entropy of
 the network's per-step onset distribution against ``R_dec`` (the velocity then follows from that
-distribution). Sampling integrates the flow from noise, thresholds at 0.5 (the tiling
+distribution); with ``"endpoint"`` the network gives ``R_flow`` itself and the velocity follows
+from it. Sampling integrates the flow from noise, thresholds at 0.5 (the tiling
 takes the nearest chain of events instead) and synthesises the trajectory from the dictionary:
 every step of the output is a step of an atom.
 """
@@ -494,12 +495,18 @@ class SFMModel(nn.Module):
 
     def velocity_from(self, out: Tensor, z: Tensor, t: Tensor) -> Tensor:
         """``dZ/dt`` from the network's raw output: itself, or ``(E[R | Z_t] - Z_t) / (1 - t)`` where
-        the output gives ``E[R | Z_t]`` (a softmax of it for ``"posterior"``, itself for ``"endpoint"``)."""
+        the output gives ``E[R | Z_t]`` (:meth:`flow_endpoint`)."""
+        if self.config.flow_output == "velocity":
+            return out
+        return (self.flow_endpoint(out, z, t) - z) / (1 - t).clamp(min=MIN_REMAINING).view(-1, 1, 1)
+
+    def flow_endpoint(self, out: Tensor, z: Tensor, t: Tensor) -> Tensor:
+        """``R_flow``, the clean endpoint the network's raw output gives at ``(z, t)``: ``Z_t + (1 - t)
+        v`` of a velocity, the softmax of onset logits (``"posterior"``), the output (``"endpoint"``)."""
         kind = self.config.flow_output
         if kind == "velocity":
-            return out
-        r_hat = onset_posterior(out) if kind == "posterior" else out
-        return (r_hat - z) / (1 - t).clamp(min=MIN_REMAINING).view(-1, 1, 1)
+            return endpoint(z, t, out)
+        return onset_posterior(out) if kind == "posterior" else out
 
     def flow_head(
         self,
@@ -544,13 +551,12 @@ class SFMModel(nn.Module):
         drop = torch.rand(b, device=x.device) < c.p_uncond if h is not None else None
         valid_len = onsets.sum((1, 2))
         out = self.flow_head(z_t, t, h, drop, valid_len)
-        if c.flow_output == "posterior":  # endpoint(z_t, t, velocity) is the posterior itself
+        if c.flow_output == "posterior":
             fm = onset_cross_entropy(out, target, onsets[:, 0]) / valid_len.clamp(min=1)
-            r_end = onset_posterior(out)
         else:
             v = self.velocity_from(out, z_t, t)
             fm = ((v - v_target) ** 2 * onsets).sum((1, 2)) / (c.num_atoms * valid_len.clamp(min=1))
-            r_end = endpoint(z_t, t, out) if c.flow_output == "velocity" else out
+        r_end = self.flow_endpoint(out, z_t, t)
         r_flow = one_per_onset(binarize(r_end) * onsets, r_end)
         psi_flow, _, _ = self.energy(x, valid, r_flow)
         loss = psi_dec + fm + c.beta * psi_flow
