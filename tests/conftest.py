@@ -11,7 +11,12 @@ settings.register_profile("default", max_examples=60, derandomize=True)
 settings.register_profile("deep", max_examples=5000)
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "default"))
 
-torch.set_num_threads(max(1, min(2, os.cpu_count() or 1)))
+# One thread per test process. These models are small, so a second thread buys little; and where
+# anything else runs beside the suite (a second test worker, a benchmark), two OpenMP threads per
+# process spin against it: the LASA fit test took 52 s on one thread and 420 s on two beside one
+# training. The environment variable reaches the lerobot-train / lerobot-eval subprocesses too.
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+torch.set_num_threads(1)
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED_DATA = Path(os.environ.get("SFM_SHARED_DATA", REPO.parent / "shared" / "data"))
