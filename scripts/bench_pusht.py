@@ -12,7 +12,8 @@ section of ``configs/pusht_sfm.json``), timed on the wall clock (process start i
 ``torch.set_num_threads(1)``, each trained policy is loaded with its processors and timed on the same
 preprocessed dataset observations (batch 1): ``predict_action_chunk`` per call, and ``select_action``
 amortised over ``--latency-calls`` consecutive calls (chunk predictions included, processors excluded).
-Prints a Markdown table and writes ``results.json`` and ``results.md`` under ``--out``; logs go to
+Prints a Markdown table (each ``avg_max_reward`` with its standard error over the episodes, and the best
+episode's) and writes ``results.json`` and ``results.md`` under ``--out``; logs go to
 ``--out/<policy>/{train,eval}.log``. ``--smoke`` numbers say nothing about the methods.
 """
 
@@ -20,8 +21,10 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import shutil
+import statistics
 import subprocess
 import sys
 import time
@@ -304,9 +307,15 @@ def evaluate(policy: str, ckpt: Path, args, out: Path) -> dict:
 
 
 def _eval_row(info_path: Path, seconds: float) -> dict:
-    overall = json.loads(info_path.read_text())["overall"]
+    info = json.loads(info_path.read_text())
+    overall = info["overall"]
+    best = [float(r) for task in info["per_task"] for r in task["metrics"]["max_rewards"]]
     return {
         "avg_max_reward": float(overall["avg_max_reward"]),
+        # One evaluation's own spread: retraining the same config moved B1's 50-episode mean by 0.07,
+        # so a table that compares means shows how settled each one is, and how close any episode came.
+        "avg_max_reward_se": statistics.stdev(best) / math.sqrt(len(best)) if len(best) > 1 else None,
+        "best_episode_max_reward": max(best),
         "pc_success": float(overall["pc_success"]),
         "n_episodes": int(overall["n_episodes"]),
         "eval_time_s": seconds,
@@ -372,17 +381,19 @@ def duration(seconds: float) -> str:
 def table(rows: list[dict]) -> str:
     base = next((r for r in rows if r["policy"] == "diffusion"), None)
     lines = [
-        "| policy | avg_max_reward | pc_success | train time (threads) | predict_action_chunk ms "
-        "| select_action ms | ratio to diffusion |",
-        "|---|---|---|---|---|---|---|",
+        "| policy | avg_max_reward (± s.e.) | best episode | pc_success | train time (threads) "
+        "| predict_action_chunk ms | select_action ms | ratio to diffusion |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         ratio = (
             f"{r['select_action_ms'] / base['select_action_ms']:.2f}x" if base else "n/a (diffusion not run)"
         )
         threads = r.get("train_threads", "unknown")
+        se = "" if r["avg_max_reward_se"] is None else f" ± {r['avg_max_reward_se']:.3f}"
         lines.append(
-            f"| {r['policy']} | {r['avg_max_reward']:.3f} | {r['pc_success']:.1f} % "
+            f"| {r['policy']} | {r['avg_max_reward']:.3f}{se} | {r['best_episode_max_reward']:.3f} "
+            f"| {r['pc_success']:.1f} % "
             f"| {duration(r['train_time_s'])} ({threads}) "
             f"| {r['predict_action_chunk_ms']:.2f} | {r['select_action_ms']:.2f} | {ratio} |"
         )

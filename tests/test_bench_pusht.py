@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from test_bench_generation import script
 from test_pusht_data import REPO_ID, hf_env, state_dataset
 
 REPO = Path(__file__).resolve().parents[1]
@@ -32,12 +33,15 @@ def test_bench_smoke_writes_table_and_json(tmp_path_factory, tmp_path):
         assert 0.0 <= r["avg_max_reward"] <= 1.0 and 0.0 <= r["pc_success"] <= 100.0 and r["n_episodes"] == 1
         assert r["train_time_s"] > 0 and r["predict_action_chunk_ms"] > 0 and r["select_action_ms"] > 0
         assert Path(r["eval_info"]).is_file()
+        # one episode: its best is the mean, and there is no spread to give
+        assert r["best_episode_max_reward"] == pytest.approx(r["avg_max_reward"])
+        assert r["avg_max_reward_se"] is None
     ckpt = Path(rows["sfm"]["checkpoint"])
     assert (ckpt / "primitive_library" / "library.safetensors").is_file() and (ckpt / "README.md").is_file()
 
     md = (out / "results.md").read_text()
     assert md.startswith(
-        "| policy | avg_max_reward | pc_success | train time (threads) | predict_action_chunk ms"
+        "| policy | avg_max_reward (± s.e.) | best episode | pc_success | train time (threads) "
     )
     assert "| sfm |" in md and "| act |" in md and "n/a (diffusion not run)" in md
     assert md.strip() in proc.stdout
@@ -114,3 +118,19 @@ def test_bench_resumes_a_killed_training_from_its_last_checkpoint(tmp_path_facto
     assert record["segments"] == 2 and record["threads"] == "1"
     assert record["train_time_s"] == pytest.approx(segments[0]["seconds"] + segments[1]["seconds"])
     assert "lerobot-train --config_path=" in (policy_dir / "train.log").read_text(), "log appended"
+
+
+def test_table_gives_each_mean_with_its_standard_error_and_the_best_episode(tmp_path):
+    bench = script("bench_pusht")
+    info = tmp_path / "eval_info.json"
+    rewards = [0.2, 0.4, 0.9]
+    metrics = {"max_rewards": rewards, "sum_rewards": [1.0, 2.0, 3.0]}
+    overall = {"avg_max_reward": 0.5, "pc_success": 0.0, "n_episodes": 3}
+    info.write_text(json.dumps({"per_task": [{"task_id": 0, "metrics": metrics}], "overall": overall}))
+    row = bench._eval_row(info, seconds=1.0)
+    # sample standard deviation of (0.2, 0.4, 0.9) is 0.3606; over sqrt(3) episodes, 0.2082
+    assert row["avg_max_reward_se"] == pytest.approx(0.20817, abs=1e-4)
+    assert row["best_episode_max_reward"] == 0.9
+    row |= {"policy": "sfm", "train_time_s": 60.0, "predict_action_chunk_ms": 1.0, "select_action_ms": 0.5}
+    line = bench.table([row]).splitlines()[-1]
+    assert line.startswith("| sfm | 0.500 ± 0.208 | 0.900 | 0.0 % |"), line
