@@ -21,8 +21,8 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import Tensor, nn
 
-from .flow import ConditionedTransformer, interpolate, sinusoidal
-from .model import check_batch, context_encoder, sample_flow
+from .flow import ConditionedTransformer, interpolate, mean_over_draws, repeat_draws, sinusoidal
+from .model import check_batch, check_flow_draws, context_encoder, sample_flow
 
 
 @dataclass
@@ -40,6 +40,7 @@ class DenseFlowConfig:
         guidance: classifier-free guidance scale at sampling (1: no guidance).
         sample_steps: ODE steps at sampling.
         sampler: ``"euler"`` or ``"heun"``.
+        flow_draws: noise draws per trajectory, averaged (as :class:`SFMModelConfig`'s).
     """
 
     channels: int
@@ -54,6 +55,7 @@ class DenseFlowConfig:
     guidance: float = 1.0
     sample_steps: int = 10
     sampler: str = "euler"
+    flow_draws: int = 1
 
     def __post_init__(self) -> None:
         self.validate()
@@ -70,6 +72,7 @@ class DenseFlowConfig:
             raise ValueError(f"dim ({self.dim}) must be divisible by heads ({self.heads})")
         if self.sample_steps < 1:
             raise ValueError(f"sample_steps must be >= 1, got {self.sample_steps}")
+        check_flow_draws(self.flow_draws)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -168,18 +171,19 @@ class DenseFlowModel(nn.Module):
         self.check_inputs(x, valid, cond)
         b = x.shape[0]
         valid = torch.ones(b, c.length, dtype=torch.bool, device=x.device) if valid is None else valid.bool()
+        k = c.flow_draws
+        x, valid, h = repeat_draws(k, x, valid, self.encode_context(cond))
         mask = valid[:, None].to(x.dtype)
         count = valid.sum(-1).clamp(min=1) * c.channels
         z0 = c.sigma * torch.randn_like(x)
-        t = torch.rand(b, device=x.device)
+        t = torch.rand(b * k, device=x.device)
         z_t, v_target = interpolate(z0, x, t)
-        h = self.encode_context(cond)
-        drop = torch.rand(b, device=x.device) < c.p_uncond if h is not None else None
+        drop = torch.rand(b * k, device=x.device) < c.p_uncond if h is not None else None
         v = self.velocity_field(z_t, t, h, drop, timeline_length(valid))
-        fm = ((v - v_target) ** 2 * mask).sum((1, 2)) / count
+        fm = mean_over_draws(((v - v_target) ** 2 * mask).sum((1, 2)) / count, k)
         with torch.no_grad():
             x_end = z_t + (1 - t)[:, None, None] * v
-            end = ((x_end - x) ** 2 * mask).sum((1, 2)) / count
+            end = mean_over_draws(((x_end - x) ** 2 * mask).sum((1, 2)) / count, k)
         return fm, {"flow": fm, "endpoint": end}
 
     # ----------------------------------------------------------------------------- sampling

@@ -29,6 +29,21 @@ def interpolate(z0: Tensor, target: Tensor, t: Tensor) -> tuple[Tensor, Tensor]:
     return (1 - tt) * z0 + tt * target, target - z0
 
 
+def repeat_draws(draws: int, *tensors: Tensor | None) -> tuple[Tensor | None, ...]:
+    """Each tensor's rows repeated ``draws`` times (row ``i`` becomes rows ``i * draws`` to ``i * draws
+    + draws - 1``; None stays None): the batch of ``draws`` noise draws per trajectory. One draw returns
+    the tensors themselves, strides included, so that ``randn_like`` of them draws the noise it drew
+    before this option existed (a documented run then trains bit for bit as it did)."""
+    if draws == 1:
+        return tensors
+    return tuple(None if x is None else x.repeat_interleave(draws, 0) for x in tensors)
+
+
+def mean_over_draws(values: Tensor, draws: int) -> Tensor:
+    """``(B * draws,)`` per-draw values laid out by :func:`repeat_draws` to their ``(B,)`` means."""
+    return values.view(-1, draws).mean(1)
+
+
 def endpoint(z_t: Tensor, t: Tensor, velocity: Tensor) -> Tensor:
     """Predicted clean endpoint ``R_flow = Z_t + (1 - t) v``."""
     return z_t + (1 - t.view(-1, *([1] * (z_t.dim() - 1)))) * velocity

@@ -21,7 +21,7 @@ import torch
 from torch import Tensor, nn
 
 from .energy import EnergyWeights, legality_energy, reconstruction, step_weights
-from .flow import VelocityNet, endpoint, guided, integrate, interpolate
+from .flow import VelocityNet, endpoint, guided, integrate, interpolate, mean_over_draws, repeat_draws
 from .placement import (
     Event,
     PlacementEncoder,
@@ -71,6 +71,10 @@ class SFMModelConfig:
         guidance: classifier-free guidance scale at sampling (1: no guidance).
         sample_steps: ODE steps at sampling.
         sampler: ``"euler"`` or ``"heun"``.
+        flow_draws: noise draws ``(Z_0, t)`` per trajectory in the flow's terms (``flow`` and
+            ``Psi(R_flow)``), averaged per trajectory (MAR's ``diffusion_batch_mul``, Li et al. 2024):
+            more draws lower the variance of the flow's gradient at the same batch of data, for
+            ``flow_draws`` passes of the velocity network; the dictionary side runs once.
         detach_target: stop the flow target's gradient into the dictionary side (ablation).
         null_weight: weight of "no owner" in the gate's soft backward.
         time_tokens: give the velocity network one token per time step beside the atom tokens
@@ -117,6 +121,7 @@ class SFMModelConfig:
     guidance: float = 1.0
     sample_steps: int = 10
     sampler: str = "euler"
+    flow_draws: int = 1
     detach_target: bool = False
     null_weight: float = 0.25
     time_tokens: bool = False
@@ -156,9 +161,15 @@ class SFMModelConfig:
             )
         if self.dim % self.heads:
             raise ValueError(f"dim ({self.dim}) must be divisible by heads ({self.heads})")
+        check_flow_draws(self.flow_draws)
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+
+def check_flow_draws(draws: int) -> None:
+    if not isinstance(draws, int) or draws < 1:
+        raise ValueError(f"flow_draws must be an integer >= 1 (noise draws per trajectory), got {draws!r}")
 
 
 def check_finite(name: str, value: Tensor) -> None:
@@ -543,22 +554,27 @@ class SFMModel(nn.Module):
         r_dec = self.infer_placement(x, valid, index)
         psi_dec, terms, x_dec = self.energy(x, valid, r_dec)
 
-        target = r_dec.detach() if c.detach_target else r_dec
-        z0 = c.sigma * torch.randn_like(target)
-        t = torch.rand(b, device=x.device)
-        z_t, v_target = interpolate(z0, target, t)
         h = self.encode_context(cond)
-        drop = torch.rand(b, device=x.device) < c.p_uncond if h is not None else None
-        valid_len = onsets.sum((1, 2))
-        out = self.flow_head(z_t, t, h, drop, valid_len)
+        # the flow's terms over flow_draws noise draws per trajectory, then averaged per trajectory
+        k = c.flow_draws
+        target, x_k, valid_k, onsets_k, h_k = repeat_draws(
+            k, r_dec.detach() if c.detach_target else r_dec, x, valid, onsets, h
+        )
+        z0 = c.sigma * torch.randn_like(target)
+        t = torch.rand(b * k, device=x.device)
+        z_t, v_target = interpolate(z0, target, t)
+        drop = torch.rand(b * k, device=x.device) < c.p_uncond if h is not None else None
+        valid_len = onsets_k.sum((1, 2))
+        out = self.flow_head(z_t, t, h_k, drop, valid_len)
         if c.flow_output == "posterior":
-            fm = onset_cross_entropy(out, target, onsets[:, 0]) / valid_len.clamp(min=1)
+            fm = onset_cross_entropy(out, target, onsets_k[:, 0]) / valid_len.clamp(min=1)
         else:
             v = self.velocity_from(out, z_t, t)
-            fm = ((v - v_target) ** 2 * onsets).sum((1, 2)) / (c.num_atoms * valid_len.clamp(min=1))
+            fm = ((v - v_target) ** 2 * onsets_k).sum((1, 2)) / (c.num_atoms * valid_len.clamp(min=1))
         r_end = self.flow_endpoint(out, z_t, t)
-        r_flow = one_per_onset(binarize(r_end) * onsets, r_end)
-        psi_flow, _, _ = self.energy(x, valid, r_flow)
+        r_flow = one_per_onset(binarize(r_end) * onsets_k, r_end)
+        psi_flow = self.energy(x_k, valid_k, r_flow)[0]
+        fm, psi_flow = mean_over_draws(fm, k), mean_over_draws(psi_flow, k)
         loss = psi_dec + fm + c.beta * psi_flow
         parts = {f"psi_{k}": v for k, v in terms.items()}
         if self.residual is not None:

@@ -15,6 +15,20 @@ def add_model_args(parser: argparse.ArgumentParser, batch_size: int) -> None:
     parser.add_argument("--max-atom-len", dest="max_atom_len", type=int)
     parser.add_argument("--dim", type=int)
     parser.add_argument("--depth", type=int)
+    parser.add_argument(
+        "--flow-draws",
+        dest="flow_draws",
+        type=int,
+        help="noise draws per trajectory in the flow's loss (default 1)",
+    )
+
+
+MODEL_ARGS = ("num_atoms", "max_atom_len", "dim", "depth", "flow_draws")
+
+
+def model_sizes(args: argparse.Namespace, preset: dict) -> dict:
+    """``preset`` with each model option given on the command line (``add_model_args``) in its place."""
+    return {**preset, **{k: getattr(args, k) for k in MODEL_ARGS if getattr(args, k) is not None}}
 
 
 def add_run_args(

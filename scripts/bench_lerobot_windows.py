@@ -48,7 +48,7 @@ from dataclasses import fields
 from pathlib import Path
 
 import torch
-from bench_args import add_model_args, add_run_args
+from bench_args import add_model_args, add_run_args, model_sizes
 
 from lerobot_sfm import viz
 from lerobot_sfm.data.windows import make_windows, split_tracks
@@ -179,10 +179,7 @@ def windows_of(tracks: list[torch.Tensor], episodes: torch.Tensor, length: int) 
 
 
 def make_forecaster(method: str, channels: int, args) -> Forecaster:
-    overrides = dict(SMOKE_MODEL if args.smoke else MODEL)
-    for key in ("num_atoms", "max_atom_len", "dim", "depth"):
-        if getattr(args, key) is not None:
-            overrides[key] = getattr(args, key)
+    overrides = model_sizes(args, SMOKE_MODEL if args.smoke else MODEL)
     overrides["max_atom_len"] = min(overrides["max_atom_len"], args.obs + args.pred)
     if method == "dense":
         return Forecaster(

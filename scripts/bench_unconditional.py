@@ -51,7 +51,7 @@ import time
 from pathlib import Path
 
 import torch
-from bench_args import add_model_args, add_run_args
+from bench_args import add_model_args, add_run_args, model_sizes
 from torch import Tensor
 
 from lerobot_sfm import viz
@@ -156,10 +156,7 @@ def histogram_jsd(real: list[Tensor], generated: list[Tensor], bins: int) -> flo
 
 
 def build(method: str, channels: int, length: int, frame: str, args):
-    sizes = dict(SMOKE_MODEL if args.smoke else MODEL)
-    for key in ("num_atoms", "max_atom_len", "dim", "depth"):
-        if getattr(args, key) is not None:
-            sizes[key] = getattr(args, key)
+    sizes = model_sizes(args, SMOKE_MODEL if args.smoke else MODEL)
     sizes["max_atom_len"] = min(sizes["max_atom_len"], length)
     if method in SFM_VARIANTS:
         # step 0 of a displacement frame (start or end) anchors the path: an error there moves all of it

@@ -118,7 +118,13 @@ def test_b5_smoke_lasa_jsd_at_three_fractions(tmp_path):
 
 def test_b5_sfm_variants_build_the_options_they_name():
     b5 = script("bench_unconditional")
-    sizes = Namespace(smoke=True, num_atoms=None, max_atom_len=None, dim=None, depth=None)
+    sizes = Namespace(smoke=True, num_atoms=None, max_atom_len=None, dim=None, depth=None, flow_draws=None)
+    drawn = Namespace(**{**vars(sizes), "flow_draws": 3})
+    for method in (*b5.SFM_VARIANTS, "dense"):
+        assert b5.build(method, 2, 20, "goal", sizes).config.flow_draws == 1
+        assert b5.build(method, 2, 20, "goal", drawn).config.flow_draws == 3, (
+            "--flow-draws reaches every method"
+        )
     for method, options in b5.SFM_VARIANTS.items():
         model = b5.build(method, 2, 20, "displacement", sizes)
         assert model.config.placement == options.get("placement", "encoder"), method

@@ -4,6 +4,8 @@ import pytest
 import torch
 from torch import nn
 
+from lerobot_sfm.dense import DenseFlowConfig, DenseFlowModel
+from lerobot_sfm.flow import mean_over_draws, repeat_draws
 from lerobot_sfm.model import SFMModel, SFMModelConfig
 from lerobot_sfm.placement import best_chain
 
@@ -241,12 +243,55 @@ def test_bad_trajectories_raise_value_errors_naming_the_problem(make, match):
 def test_bad_config_and_context_raise_value_errors():
     with pytest.raises(ValueError, match="shorter than the longest atom"):
         SFMModelConfig(channels=2, length=8, max_atom_len=12)
+    for config in (SFMModelConfig, DenseFlowConfig):
+        with pytest.raises(ValueError, match="flow_draws must be an integer >= 1"):
+            config(channels=2, length=16, flow_draws=0)
     model = small_model()
     x, cond = batch()
     with pytest.raises(ValueError, match="context must be"):
         model.loss(x, cond=cond[:, :3])
     with pytest.raises(ValueError, match="context holds NaN"):
         model.loss(x, cond=cond.clone().fill_(float("nan")))
+
+
+@pytest.mark.parametrize(
+    "make",
+    [
+        lambda k: small_model(placement="tiling", flow_draws=k),
+        lambda k: DenseFlowModel(DenseFlowConfig(2, 16, cond_dim=4, dim=32, depth=1, heads=2, flow_draws=k)),
+    ],
+    ids=["sfm-tiling", "dense"],
+)
+def test_flow_draws_average_each_trajectorys_flow_terms_over_independent_noise_draws(make):
+    values = torch.tensor([1.0, 2.0, 5.0])  # the layout: each trajectory's draws sit together, in order
+    assert repeat_draws(2, values)[0].tolist() == [1.0, 1.0, 2.0, 2.0, 5.0, 5.0]
+    assert torch.equal(mean_over_draws(repeat_draws(4, values)[0] * torch.tensor([0.5, 1.5] * 6), 4), values)
+    x, cond = batch()
+    losses, flows = {}, {}
+    for k in (1, 8):
+        torch.manual_seed(0)
+        model = make(k)
+        with torch.no_grad():
+            # the velocity network's zero head would make every draw's loss the same |R - Z_0|^2 scale
+            for p in model.velocity.parameters():
+                p.add_(0.1 * torch.randn_like(p))
+        runs = []
+        for seed in range(24):
+            torch.manual_seed(seed)
+            loss, parts = model.loss(x, cond=cond)
+            assert loss.shape == parts["flow"].shape == (6,)
+            runs.append(parts)
+        flows[k] = torch.stack([r["flow"] for r in runs])  # (seeds, B)
+        losses[k] = runs
+    if "psi_dec" in losses[1][0]:  # the tiling's dictionary side is deterministic and runs once
+        assert torch.equal(losses[1][0]["psi_dec"], losses[8][5]["psi_dec"])
+    # eight draws per trajectory: its flow term varies about sqrt(8) times less across seeds (pooled over
+    # the batch, whose six trajectories' spreads differ) ...
+    ratio = (flows[8].var(0).mean() / flows[1].var(0).mean()).sqrt()
+    assert ratio < 0.6, ratio
+    # ... around the same expectation (within 4 standard errors of the one-draw mean)
+    gap = (flows[8].mean() - flows[1].mean()).abs()
+    assert gap < 4 * (flows[1].var(0).mean() / flows[1].numel()).sqrt(), gap
 
 
 def test_sampling_bad_inputs_raise_value_errors():

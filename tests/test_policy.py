@@ -106,6 +106,7 @@ def test_model_options_reach_the_model():
         (dict(flow_output="posterior", sampler="heun"), "sampler='euler' only"),
         (dict(flow_output="endpoint", sampler="heun"), "sampler='euler' only"),
         (dict(placement="table"), "placement"),
+        (dict(flow_draws=0), "flow_draws must be an integer >= 1"),
     ],
 )
 def test_config_rejects_bad_values(kw, match):

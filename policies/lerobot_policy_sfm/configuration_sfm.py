@@ -9,7 +9,7 @@ from lerobot.optim.optimizers import AdamWConfig
 from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
-from lerobot_sfm.model import FLOW_OUTPUTS
+from lerobot_sfm.model import FLOW_OUTPUTS, check_flow_draws
 
 ACTION_FRAMES = ("relative", "displacement", "absolute")
 PLACEMENTS = ("encoder", "tiling")
@@ -55,6 +55,9 @@ class SFMConfig(PreTrainedConfig):
         guidance: guidance scale at sampling, 1 = none. Default 1.0.
         sample_steps: ODE steps at sampling. Default 10.
         sampler: ``"euler"`` or ``"heun"``. Default ``"euler"``.
+        flow_draws: noise draws per training chunk in the flow's loss terms, averaged
+            (``SFMModelConfig.flow_draws``): a lower-variance flow gradient from the same batch, for
+            that many passes of the flow network. Default 1.
         sample_temperature: std of the flow's source noise at inference, in units of its training
             std (0: the deterministic chunk, ``Z_0 = 0``, every time). Default 1.0.
         time_tokens: give the flow's velocity network one token per chunk step beside its atom
@@ -120,6 +123,7 @@ class SFMConfig(PreTrainedConfig):
     guidance: float = 1.0
     sample_steps: int = 10
     sampler: str = "euler"
+    flow_draws: int = 1
     sample_temperature: float = 1.0
     time_tokens: bool = False
     flow_output: str = "velocity"
@@ -183,6 +187,7 @@ class SFMConfig(PreTrainedConfig):
                 f"flow_output={self.flow_output!r} samples with sampler='euler' only (got {self.sampler!r}): its "
                 "velocity is undefined at t = 1, where Heun's last corrector evaluates it"
             )
+        check_flow_draws(self.flow_draws)
         if self.action_frame not in ACTION_FRAMES:
             raise ValueError(f"action_frame must be one of {ACTION_FRAMES}, got {self.action_frame!r}")
         if not self.vision_backbone.startswith("resnet"):

@@ -89,6 +89,7 @@ class SFMPolicy(PreTrainedPolicy):
                 guidance=config.guidance,
                 sample_steps=config.sample_steps,
                 sampler=config.sampler,
+                flow_draws=config.flow_draws,
                 time_tokens=config.time_tokens,
                 flow_output=config.flow_output,
                 residual=config.residual,
