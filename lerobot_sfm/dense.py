@@ -171,19 +171,19 @@ class DenseFlowModel(nn.Module):
         self.check_inputs(x, valid, cond)
         b = x.shape[0]
         valid = torch.ones(b, c.length, dtype=torch.bool, device=x.device) if valid is None else valid.bool()
-        k = c.flow_draws
-        x, valid, h = repeat_draws(k, x, valid, self.encode_context(cond))
+        draws = c.flow_draws
+        x, valid, h = repeat_draws(draws, x, valid, self.encode_context(cond))
         mask = valid[:, None].to(x.dtype)
         count = valid.sum(-1).clamp(min=1) * c.channels
         z0 = c.sigma * torch.randn_like(x)
-        t = torch.rand(b * k, device=x.device)
+        t = torch.rand(b * draws, device=x.device)
         z_t, v_target = interpolate(z0, x, t)
-        drop = torch.rand(b * k, device=x.device) < c.p_uncond if h is not None else None
+        drop = torch.rand(b * draws, device=x.device) < c.p_uncond if h is not None else None
         v = self.velocity_field(z_t, t, h, drop, timeline_length(valid))
-        fm = mean_over_draws(((v - v_target) ** 2 * mask).sum((1, 2)) / count, k)
+        fm = mean_over_draws(((v - v_target) ** 2 * mask).sum((1, 2)) / count, draws)
         with torch.no_grad():
             x_end = z_t + (1 - t)[:, None, None] * v
-            end = mean_over_draws(((x_end - x) ** 2 * mask).sum((1, 2)) / count, k)
+            end = mean_over_draws(((x_end - x) ** 2 * mask).sum((1, 2)) / count, draws)
         return fm, {"flow": fm, "endpoint": end}
 
     # ----------------------------------------------------------------------------- sampling

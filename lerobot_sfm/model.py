@@ -168,6 +168,7 @@ class SFMModelConfig:
 
 
 def check_flow_draws(draws: int) -> None:
+    """Raise ``ValueError`` unless ``flow_draws`` is a whole number of draws, at least one."""
     if not isinstance(draws, int) or draws < 1:
         raise ValueError(f"flow_draws must be an integer >= 1 (noise draws per trajectory), got {draws!r}")
 
@@ -556,25 +557,25 @@ class SFMModel(nn.Module):
 
         h = self.encode_context(cond)
         # the flow's terms over flow_draws noise draws per trajectory, then averaged per trajectory
-        k = c.flow_draws
-        target, x_k, valid_k, onsets_k, h_k = repeat_draws(
-            k, r_dec.detach() if c.detach_target else r_dec, x, valid, onsets, h
+        draws = c.flow_draws
+        target, x_draws, valid_draws, onsets_draws, h_draws = repeat_draws(
+            draws, r_dec.detach() if c.detach_target else r_dec, x, valid, onsets, h
         )
         z0 = c.sigma * torch.randn_like(target)
-        t = torch.rand(b * k, device=x.device)
+        t = torch.rand(b * draws, device=x.device)
         z_t, v_target = interpolate(z0, target, t)
-        drop = torch.rand(b * k, device=x.device) < c.p_uncond if h is not None else None
-        valid_len = onsets_k.sum((1, 2))
-        out = self.flow_head(z_t, t, h_k, drop, valid_len)
+        drop = torch.rand(b * draws, device=x.device) < c.p_uncond if h is not None else None
+        valid_len = onsets_draws.sum((1, 2))
+        out = self.flow_head(z_t, t, h_draws, drop, valid_len)
         if c.flow_output == "posterior":
-            fm = onset_cross_entropy(out, target, onsets_k[:, 0]) / valid_len.clamp(min=1)
+            fm = onset_cross_entropy(out, target, onsets_draws[:, 0]) / valid_len.clamp(min=1)
         else:
             v = self.velocity_from(out, z_t, t)
-            fm = ((v - v_target) ** 2 * onsets_k).sum((1, 2)) / (c.num_atoms * valid_len.clamp(min=1))
+            fm = ((v - v_target) ** 2 * onsets_draws).sum((1, 2)) / (c.num_atoms * valid_len.clamp(min=1))
         r_end = self.flow_endpoint(out, z_t, t)
-        r_flow = one_per_onset(binarize(r_end) * onsets_k, r_end)
-        psi_flow = self.energy(x_k, valid_k, r_flow)[0]
-        fm, psi_flow = mean_over_draws(fm, k), mean_over_draws(psi_flow, k)
+        r_flow = one_per_onset(binarize(r_end) * onsets_draws, r_end)
+        psi_flow = self.energy(x_draws, valid_draws, r_flow)[0]
+        fm, psi_flow = mean_over_draws(fm, draws), mean_over_draws(psi_flow, draws)
         loss = psi_dec + fm + c.beta * psi_flow
         parts = {f"psi_{k}": v for k, v in terms.items()}
         if self.residual is not None:

@@ -161,6 +161,10 @@ def test_forward_reports_loss_and_energy_terms():
     assert per_sample.shape == (4,)
     assert "atoms_initialized" in policy.state_dict()
     assert list(policy.get_optim_params())
+    drawn = make_policy(flow_draws=3)
+    assert drawn.model.config.flow_draws == 3, "--policy.flow_draws reaches the model"
+    per_sample, _ = drawn.forward(train_batch(), reduction="none")
+    assert per_sample.shape == (4,), "several draws still give one loss per chunk"
 
 
 def test_predict_chunk_and_select_action_queue():
