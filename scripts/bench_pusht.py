@@ -285,7 +285,7 @@ def evaluate(policy: str, ckpt: Path, args, out: Path) -> dict:
         newer = info_path.stat().st_mtime > (ckpt / "model.safetensors").stat().st_mtime
         if newer and int(overall["n_episodes"]) == args.episodes:
             print(f"[{policy}] reusing the evaluation in {info_path}", flush=True)
-            return _eval_row(info_path, float(overall["eval_s"]))
+            return eval_row(info_path, float(overall["eval_s"]))
     if eval_dir.exists():
         shutil.rmtree(eval_dir)
     batch = min(10, args.episodes)
@@ -303,10 +303,11 @@ def evaluate(policy: str, ckpt: Path, args, out: Path) -> dict:
     seconds = run(cmd, out / policy / "eval.log", timeout=None)
     if not info_path.is_file():
         raise RuntimeError(f"[{policy}] lerobot-eval wrote no {info_path}; see {out / policy / 'eval.log'}")
-    return _eval_row(info_path, seconds)
+    return eval_row(info_path, seconds)
 
 
-def _eval_row(info_path: Path, seconds: float) -> dict:
+def eval_row(info_path: Path, seconds: float | None = None) -> dict:
+    """One lerobot-eval output's columns: mean best reward, its standard error, best episode, success."""
     info = json.loads(info_path.read_text())
     overall = info["overall"]
     best = [float(r) for task in info["per_task"] for r in task["metrics"]["max_rewards"]]
@@ -378,6 +379,12 @@ def duration(seconds: float) -> str:
     return f"{seconds:.0f} s" if seconds < 120 else f"{seconds / 60:.1f} min"
 
 
+def reward_cells(row: dict) -> str:
+    """``mean ± s.e. | best episode`` of an :func:`eval_row` (no s.e. for one episode)."""
+    se = "" if row["avg_max_reward_se"] is None else f" ± {row['avg_max_reward_se']:.3f}"
+    return f"{row['avg_max_reward']:.3f}{se} | {row['best_episode_max_reward']:.3f}"
+
+
 def table(rows: list[dict]) -> str:
     base = next((r for r in rows if r["policy"] == "diffusion"), None)
     lines = [
@@ -390,10 +397,8 @@ def table(rows: list[dict]) -> str:
             f"{r['select_action_ms'] / base['select_action_ms']:.2f}x" if base else "n/a (diffusion not run)"
         )
         threads = r.get("train_threads", "unknown")
-        se = "" if r["avg_max_reward_se"] is None else f" ± {r['avg_max_reward_se']:.3f}"
         lines.append(
-            f"| {r['policy']} | {r['avg_max_reward']:.3f}{se} | {r['best_episode_max_reward']:.3f} "
-            f"| {r['pc_success']:.1f} % "
+            f"| {r['policy']} | {reward_cells(r)} | {r['pc_success']:.1f} % "
             f"| {duration(r['train_time_s'])} ({threads}) "
             f"| {r['predict_action_chunk_ms']:.2f} | {r['select_action_ms']:.2f} | {ratio} |"
         )

@@ -127,10 +127,16 @@ def test_table_gives_each_mean_with_its_standard_error_and_the_best_episode(tmp_
     metrics = {"max_rewards": rewards, "sum_rewards": [1.0, 2.0, 3.0]}
     overall = {"avg_max_reward": 0.5, "pc_success": 0.0, "n_episodes": 3}
     info.write_text(json.dumps({"per_task": [{"task_id": 0, "metrics": metrics}], "overall": overall}))
-    row = bench._eval_row(info, seconds=1.0)
+    row = bench.eval_row(info, seconds=1.0)
     # sample standard deviation of (0.2, 0.4, 0.9) is 0.3606; over sqrt(3) episodes, 0.2082
     assert row["avg_max_reward_se"] == pytest.approx(0.20817, abs=1e-4)
     assert row["best_episode_max_reward"] == 0.9
     row |= {"policy": "sfm", "train_time_s": 60.0, "predict_action_chunk_ms": 1.0, "select_action_ms": 0.5}
     line = bench.table([row]).splitlines()[-1]
     assert line.startswith("| sfm | 0.500 ± 0.208 | 0.900 | 0.0 % |"), line
+    # the same columns for any finished evaluation, by folder or by file
+    listed = script("summarize_evals").summary([tmp_path, info]).splitlines()
+    assert listed[2] == f"| {tmp_path} | 0.500 ± 0.208 | 0.900 | 0.0 % | 3 |", listed
+    assert listed[3].startswith(f"| {info} | 0.500 ± 0.208 |")
+    with pytest.raises(SystemExit, match="lerobot-eval --output_dir"):
+        script("summarize_evals").summary([tmp_path / "missing"])
