@@ -265,6 +265,8 @@ def test_bad_config_and_context_raise_value_errors():
 def test_flow_draws_average_each_trajectorys_flow_terms_over_independent_noise_draws(make):
     values = torch.tensor([1.0, 2.0, 5.0])  # the layout: each trajectory's draws sit together, in order
     assert repeat_draws(2, values)[0].tolist() == [1.0, 1.0, 2.0, 2.0, 5.0, 5.0]
+    strided = torch.randn(3, 4).t()  # one draw hands back the tensor itself, strides and all, so randn_like
+    assert repeat_draws(1, strided)[0] is strided  # of it draws the noise the code before the option drew
     assert torch.equal(mean_over_draws(repeat_draws(4, values)[0] * torch.tensor([0.5, 1.5] * 6), 4), values)
     x, cond = batch()
     losses, flows = {}, {}
