@@ -28,7 +28,9 @@ from .placement import (
     PlacementTable,
     best_chain,
     binarize,
+    continuity_costs,
     decompose,
+    event_ends,
     gate,
     one_per_onset,
     straight_through_bernoulli,
@@ -346,6 +348,14 @@ def sample_flow(
     return integrate(fn, noise, steps or c.sample_steps, sampler or c.sampler, project), inside
 
 
+def medoid(samples: Tensor) -> Tensor:
+    """``(B,)``: which of each row's ``N`` samples ``(B, N, ...)`` lies nearest the others (least sum of
+    squared distances): the consensus sample, itself one of the samples (a real composition, where
+    their mean would not be one)."""
+    flat = samples.flatten(2)
+    return torch.cdist(flat, flat).pow(2).sum(-1).argmin(-1)
+
+
 class ResidualCorrection(nn.Module):
     """A small correction ``r(D(R), h)`` on top of the synthesis, ``(B, C, L)``.
 
@@ -587,7 +597,16 @@ class SFMModel(nn.Module):
 
     # ----------------------------------------------------------------------------- sampling
     @torch.no_grad()
-    def sample_placement(self, cond: Tensor | None = None, num_samples: int = 1, **options) -> Tensor:
+    def sample_placement(
+        self,
+        cond: Tensor | None = None,
+        num_samples: int = 1,
+        *,
+        start: Tensor | None = None,
+        start_weight: float = 0.0,
+        continuity: float = 0.0,
+        **options,
+    ) -> Tensor:
         """Binary placements ``(B * num_samples, M, L)`` integrated from noise, thresholded at 0.5
         (with ``placement="tiling"``: the legal chain of events nearest the flow's endpoint).
 
@@ -595,13 +614,33 @@ class SFMModel(nn.Module):
         ``valid_len``, ``batch_size``, ``known``, ``known_mask``, ``temperature``); here ``known``
         ``(B, M, L)`` placements with ``known_mask`` ``(B, 1, L)`` fix those onset columns (for
         instance the events that explain an observed prefix); the flow fills in the rest around them.
+
+        The tiling's chain can also be priced by the legality energy's continuity, in squared model
+        units per unit of distance from the endpoint: ``continuity`` times ``||b_e - a_e'||^2`` of
+        neighbouring events (``Psi_geo``'s spatial term), and ``start_weight`` times ``||a_e - start||^2``
+        of the first event, ``start`` ``(B, C)`` being where the trajectory is known to begin (a
+        policy: where its previous chunk's plan has got to).
         """
+        if start_weight < 0 or continuity < 0:
+            raise ValueError(f"start_weight and continuity must be >= 0, got {start_weight}, {continuity}")
         with self.dictionary.frozen():  # the atoms do not change between network steps
             z1, onsets = sample_flow(self, self.dictionary.num_atoms, cond, num_samples, **options)
             if self.config.placement == "tiling":
                 # trained on chains only: the legal chain nearest the endpoint in squared distance
                 # (choosing event e changes ||R - z1||^2 by 1 - 2 z1[e])
-                return best_chain(1 - 2 * z1, onsets[:, 0] > 0, self.dictionary.integer_widths())
+                d = self.dictionary
+                atoms, widths = d.effective_atoms(), d.integer_widths()
+                cost = 1 - 2 * z1
+                if start is not None and start_weight:
+                    if start.shape != (cost.shape[0] // num_samples, self.config.channels):
+                        raise ValueError(
+                            f"start must be (B, {self.config.channels}), got {tuple(start.shape)}"
+                        )
+                    first = event_ends(atoms, widths)[0]  # (M, C)
+                    gap = first[None] - start.to(cost).repeat_interleave(num_samples, dim=0)[:, None]
+                    cost[:, :, 0] = cost[:, :, 0] + start_weight * gap.pow(2).sum(-1)
+                transition = continuity * continuity_costs(atoms, widths) if continuity else None
+                return best_chain(cost, onsets[:, 0] > 0, widths, transition)
         return one_per_onset((z1 > 0.5).to(z1.dtype) * onsets, z1)
 
     @torch.no_grad()

@@ -6,8 +6,8 @@ from torch import nn
 
 from lerobot_sfm.dense import DenseFlowConfig, DenseFlowModel
 from lerobot_sfm.flow import mean_over_draws, repeat_draws
-from lerobot_sfm.model import SFMModel, SFMModelConfig
-from lerobot_sfm.placement import best_chain
+from lerobot_sfm.model import SFMModel, SFMModelConfig, medoid
+from lerobot_sfm.placement import best_chain, continuity_costs, event_ends
 
 
 def small_model(**kw) -> SFMModel:
@@ -313,6 +313,11 @@ def test_sampling_bad_inputs_raise_value_errors():
         model.sample_placement(
             cond, 1, known=torch.full((2, m, length), float("nan")), known_mask=torch.ones(2, 1, length)
         )
+    tiling = small_model(placement="tiling")
+    with pytest.raises(ValueError, match=r"start must be \(B, 2\)"):
+        tiling.sample_placement(cond, 1, start=torch.zeros(2, 3), start_weight=1.0)
+    with pytest.raises(ValueError, match="must be >= 0"):
+        tiling.sample_placement(cond, 1, continuity=-1.0)
 
 
 def test_same_seed_same_loss_and_samples():
@@ -388,6 +393,54 @@ def test_tiling_model_samples_legal_chains_that_follow_the_flow():
     chain = events[:1]
     z1 = chain + 0.2 * torch.randn_like(chain).clamp(-1, 1)
     assert torch.equal(best_chain(1 - 2 * z1, torch.ones(1, 16, dtype=torch.bool), widths), chain)
+
+
+def chain_order(row: torch.Tensor) -> list[int]:
+    """The atoms of one binary placement ``(M, L)``, in onset order."""
+    atoms, onsets = row.nonzero(as_tuple=True)
+    return atoms[onsets.argsort()].tolist()
+
+
+def test_tiling_decoding_prices_continuity_and_a_known_start():
+    """Priced far above the flow's endpoint, each term picks the chain it asks for: the first atom
+    whose start point is nearest ``start``, and the chain with the least summed gap between
+    neighbouring atoms (the exact minimum over legal chains); at weight 0 nothing changes."""
+    torch.manual_seed(0)
+    model = small_model(placement="tiling")
+    x, cond = batch()
+    model.dictionary.init_from_segments(x)
+    d = model.dictionary
+    atoms, widths = d.effective_atoms().detach(), d.integer_widths().detach()
+    noise = torch.randn(6, 8, 16)
+    plain = model.sample_placement(cond, noise=noise)
+    unpriced = model.sample_placement(cond, noise=noise, start=torch.zeros(6, 2), start_weight=0.0)
+    assert torch.equal(unpriced, plain)
+
+    start = 2 * torch.randn(6, 2)
+    anchored = model.sample_placement(cond, noise=noise, start=start, start_weight=1e6)
+    nearest = ((event_ends(atoms, widths)[0][None] - start[:, None]) ** 2).sum(-1).argmin(1)
+    assert [chain_order(r)[0] for r in anchored] == nearest.tolist()
+    assert [chain_order(r)[0] for r in plain] != nearest.tolist(), "the flow alone starts elsewhere"
+
+    gaps = continuity_costs(atoms, widths)
+
+    def summed_gap(events):
+        orders = map(chain_order, events)
+        return torch.tensor([sum(float(gaps[a, b]) for a, b in zip(o, o[1:], strict=False)) for o in orders])
+
+    smooth = model.sample_placement(cond, noise=noise, continuity=1e6)
+    everywhere = torch.ones(6, 16, dtype=torch.bool)
+    least = best_chain(torch.zeros(6, 8, 16), everywhere, widths, gaps)
+    torch.testing.assert_close(summed_gap(smooth), summed_gap(least))
+    assert (summed_gap(plain) > summed_gap(least) + 1e-6).any(), "the flow alone leaves gaps"
+    assert_legal_chains(smooth, widths.round(), [16] * 6)
+
+
+def test_medoid_is_the_sample_nearest_the_others():
+    samples = torch.tensor([[0.0, 1.0, 1.1, 5.0], [3.0, -1.0, 0.0, 0.5]])[..., None, None]
+    # summed squared distances to the others: row 0 27.21, 17.01, 16.43, 56.21; row 1 31.25, 19.25,
+    # 10.25, 8.75 (the mean of row 1, 0.625, is none of its samples)
+    assert medoid(samples).tolist() == [2, 3]
 
 
 def tiling_model_with_a_random_head(flow_output: str):

@@ -15,7 +15,8 @@ from lerobot.configs.types import FeatureType, PolicyFeature  # noqa: E402
 from lerobot_policy_sfm import SFMConfig, SFMPolicy, make_sfm_pre_post_processors  # noqa: E402
 from test_pusht_data import REPO_ID, hf_env  # noqa: E402
 
-from lerobot_sfm.placement import Event  # noqa: E402
+from lerobot_sfm.model import medoid  # noqa: E402
+from lerobot_sfm.placement import Event, event_ends  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 BIN = REPO / ".venv" / "bin"
@@ -96,6 +97,28 @@ def test_model_options_reach_the_model():
         assert (model.placement is None) == (kw.get("placement") == "tiling"), "tiling learns no encoder"
 
 
+def test_learn_atoms_false_holds_the_seeded_dictionary_while_the_flow_trains():
+    policy = make_policy(placement="tiling", learn_atoms=False).train()
+    batch = train_batch()
+    policy(batch)  # the first batch seeds the atoms from its segments
+    d = policy.model.dictionary
+    seeded = [t.detach().clone() for t in (d.atoms, d.width_logits)]
+    flow_before = [p.detach().clone() for p in policy.model.velocity.parameters()]
+    optimizer = torch.optim.AdamW(policy.get_optim_params(), lr=1e-2)
+    assert not {id(d.atoms), id(d.width_logits)} & {id(p) for p in optimizer.param_groups[0]["params"]}
+    for _ in range(3):
+        loss, _ = policy(batch)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    assert all(torch.equal(a, b) for a, b in zip(seeded, (d.atoms, d.width_logits), strict=True))
+    moved = [
+        not torch.equal(a, b) for a, b in zip(flow_before, policy.model.velocity.parameters(), strict=True)
+    ]
+    assert any(moved), "the flow still learns"
+    assert make_policy().model.dictionary.atoms.requires_grad, "the default learns its atoms"
+
+
 @pytest.mark.parametrize(
     "kw, match",
     [
@@ -107,6 +130,9 @@ def test_model_options_reach_the_model():
         (dict(flow_output="endpoint", sampler="heun"), "sampler='euler' only"),
         (dict(placement="table"), "placement"),
         (dict(flow_draws=0), "flow_draws must be an integer >= 1"),
+        (dict(decode_start=-1.0), "decode_continuity and decode_start must be >= 0"),
+        (dict(decode_continuity=-1.0), "decode_continuity and decode_start must be >= 0"),
+        (dict(chunk_candidates=0), "chunk_candidates must be an integer >= 1"),
     ],
 )
 def test_config_rejects_bad_values(kw, match):
@@ -181,6 +207,41 @@ def test_predict_chunk_and_select_action_queue():
     actions = [policy.select_action(observation(batch)) for _ in range(6)]
     assert all(a.shape == (4, 2) for a in actions)
     assert len(calls) == 2, "a new chunk every n_action_steps (4) calls"
+
+
+def test_chunk_candidates_give_the_medoid_of_that_many_sampled_chunks():
+    obs = observation(train_batch(seed=3))
+    single, several = make_policy().eval(), make_policy(chunk_candidates=3).eval()  # the same weights
+    noise = torch.randn(4 * 3, 8, 8)  # the candidates of one observation are consecutive rows
+    each = torch.stack([single.predict_action_chunk(obs, noise=noise[i::3]) for i in range(3)], 1)
+    expected = each[torch.arange(4), medoid(each)]
+    torch.testing.assert_close(several.predict_action_chunk(obs, noise=noise), expected)
+    assert len(several.last_events) == 4
+    assert not torch.equal(each[:, 0], each[:, 1]), "the candidates differ"
+
+
+def test_decode_start_begins_each_chunk_where_the_previous_plan_has_got_to():
+    policy = make_policy(placement="tiling", decode_start=1e6).eval()
+    obs = observation(train_batch(seed=2))
+    d = policy.model.dictionary
+    starts = event_ends(d.effective_atoms().detach(), d.integer_widths().detach())[0]
+
+    def first_atoms():
+        return [min(events, key=lambda e: e.onset).atom for events in policy.last_events]
+
+    def nearest(point):
+        return ((starts[None] - point[:, None]) ** 2).sum(-1).argmin(1).tolist()
+
+    policy.select_action(obs)
+    assert first_atoms() == nearest(torch.zeros(4, 2)), "an episode's first chunk: the current state"
+    planned = policy._planned_next.clone()
+    for _ in range(4):  # n_action_steps = 4: the fifth call predicts the next chunk
+        policy.select_action(obs)
+    anchor = obs["observation.state"]  # relative frame: the chunk is composed around the state
+    assert first_atoms() == nearest((planned - anchor) / policy.frame_scale)
+    assert first_atoms() != nearest(torch.zeros(4, 2)), "the plan, not the state, decided"
+    policy.reset()
+    assert policy._planned_next is None, "a new episode starts from its state again"
 
 
 @pytest.mark.parametrize("frame", ["relative", "displacement", "absolute"])

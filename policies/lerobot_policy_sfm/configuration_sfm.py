@@ -60,6 +60,16 @@ class SFMConfig(PreTrainedConfig):
             that many passes of the flow network. Default 1.
         sample_temperature: std of the flow's source noise at inference, in units of its training
             std (0: the deterministic chunk, ``Z_0 = 0``, every time). Default 1.0.
+        decode_continuity, decode_start: with ``placement="tiling"``, the legality energy's continuity
+            in the choice of the chunk's chain of atoms at inference (``SFMModel.sample_placement``):
+            ``decode_continuity`` prices the gap between neighbouring atoms, ``decode_start`` the gap
+            between the first atom and where the previous chunk's plan has got to (at an episode's
+            first chunk, the current state when actions are relative to it), each in squared model
+            units per unit of distance from the flow's endpoint. Default 0.0 (the nearest chain alone).
+        chunk_candidates: chunks sampled per observation at inference; the one nearest the others (the
+            medoid, ``lerobot_sfm.model.medoid``) is used, so the policy follows the mode its samples
+            agree on and its chunk is still one composition of atoms. Costs that many flow samples
+            (batched). Default 1 (the single sample).
         time_tokens: give the flow's velocity network one token per chunk step beside its atom
             tokens (``SFMModelConfig.time_tokens``). Default False.
         flow_output: ``"velocity"``, the flow's network regresses the velocity (METHOD's objective);
@@ -74,6 +84,9 @@ class SFMConfig(PreTrainedConfig):
             (``SFMModelConfig.detach_target``): the atoms and the placement encoder then learn only to
             account for the actions, not to be easy for the flow to predict. Default False.
         init_atoms_from_data: seed the atoms from segments of the first training batch. Default True.
+        learn_atoms: train the atoms and their lengths. False holds the dictionary as it was seeded
+            (from data or ``init_library``): the tiling's chains, the flow's targets, then stay put
+            through training instead of following atoms that move. Default True.
         init_library: a primitive library (directory or Hub repo id, as ``PrimitiveLibrary.save`` /
             ``push_to_hub`` write it) whose atoms start the dictionary instead of data seeding; its
             ``(M, C, K)`` must equal ``(num_atoms, action dim, max_atom_len)``. Default None.
@@ -125,11 +138,15 @@ class SFMConfig(PreTrainedConfig):
     sampler: str = "euler"
     flow_draws: int = 1
     sample_temperature: float = 1.0
+    decode_continuity: float = 0.0
+    decode_start: float = 0.0
+    chunk_candidates: int = 1
     time_tokens: bool = False
     flow_output: str = "velocity"
     residual: bool = False
     detach_target: bool = False
     init_atoms_from_data: bool = True
+    learn_atoms: bool = True
     init_library: str | None = None
     dataset_repo_id: str | None = None
 
@@ -175,6 +192,17 @@ class SFMConfig(PreTrainedConfig):
             raise ValueError(
                 f"sample_temperature must be >= 0 (0: deterministic chunks), got {self.sample_temperature}"
             )
+        if self.decode_continuity < 0 or self.decode_start < 0:
+            raise ValueError(
+                f"decode_continuity and decode_start must be >= 0 (0: not priced), got "
+                f"{self.decode_continuity} and {self.decode_start}"
+            )
+        if (
+            isinstance(self.chunk_candidates, bool)
+            or not isinstance(self.chunk_candidates, int)
+            or (self.chunk_candidates < 1)
+        ):
+            raise ValueError(f"chunk_candidates must be an integer >= 1, got {self.chunk_candidates!r}")
         if self.placement not in PLACEMENTS:
             raise ValueError(
                 f"placement must be one of {PLACEMENTS}, got {self.placement!r} (a per-trajectory table "

@@ -26,7 +26,7 @@ from torch import Tensor
 
 from lerobot_sfm import hub
 from lerobot_sfm.library import PrimitiveLibrary, atomic_write, load_library, upload_folder
-from lerobot_sfm.model import SFMModel, SFMModelConfig, check_finite
+from lerobot_sfm.model import SFMModel, SFMModelConfig, check_finite, medoid
 from lerobot_sfm.placement import Event
 from lerobot_sfm.vision import ImageEncoder
 
@@ -97,6 +97,7 @@ class SFMPolicy(PreTrainedPolicy):
                 energy=config.energy_weights,
             )
         )
+        self.model.dictionary.requires_grad_(config.learn_atoms)
         # saved with the weights, so that a resumed run does not re-seed its atoms
         seeded = not config.init_atoms_from_data or config.init_library is not None
         self.register_buffer("atoms_initialized", torch.tensor(seeded))
@@ -108,6 +109,7 @@ class SFMPolicy(PreTrainedPolicy):
             self._init_from_library(config.init_library)
         self._last_placement: Tensor | None = None
         self._last_events: list[list[Event]] | None = None
+        self._planned_next: Tensor | None = None  # (B, A): where the last chunk's plan has got to
         self.reset()
 
     @property
@@ -124,7 +126,7 @@ class SFMPolicy(PreTrainedPolicy):
 
     # ------------------------------------------------------------------------------ LeRobot API
     def get_optim_params(self):
-        return self.parameters()
+        return [p for p in self.parameters() if p.requires_grad]  # learn_atoms=False holds the atoms
 
     def reset(self) -> None:
         """Clear the observation and action queues (called at every episode start)."""
@@ -132,6 +134,7 @@ class SFMPolicy(PreTrainedPolicy):
             k: deque(maxlen=self.config.n_obs_steps) for k in (*self.state_keys, *self.image_keys)
         }
         self._queues[ACTION] = deque(maxlen=self.config.n_action_steps)
+        self._planned_next = None
 
     def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict[str, float]]:
         """The joint SFM loss of a normalized training batch: scalar (``"mean"``) or ``(B,)`` (``"none"``)."""
@@ -185,21 +188,34 @@ class SFMPolicy(PreTrainedPolicy):
         """``(B, chunk_size, A)`` normalized actions synthesised from primitives.
 
         Uses the queued observations after ``select_action`` filled them, else ``batch`` as given
-        (``(B, n_obs_steps, ...)`` or, for one step, ``(B, ...)``). ``noise`` ``(B, M, chunk_size)``
-        fixes the flow's source sample (zeros: the deterministic chunk); without it the sample is
-        drawn with ``config.sample_temperature`` times the training noise's std. The events behind
-        it are left in ``self.last_events``.
+        (``(B, n_obs_steps, ...)`` or, for one step, ``(B, ...)``). ``noise`` ``(B * chunk_candidates,
+        M, chunk_size)`` fixes the flow's source samples (zeros: the deterministic chunk); without it
+        they are drawn with ``config.sample_temperature`` times the training noise's std. With
+        ``config.chunk_candidates > 1`` the chunk is the medoid of that many samples. With
+        ``config.decode_start``, the chunk's chain begins near where the previous chunk's plan has got
+        to (see :meth:`select_action`). The events behind it are left in ``self.last_events``.
         """
         if any(len(self._queues[k]) for k in self._queues if k != ACTION):
             batch = {
                 k: torch.stack(list(q), dim=1) for k, q in self._queues.items() if k != ACTION and len(q)
             }
         cond = self._context(batch)
+        n = self.config.chunk_candidates
         with self.model.dictionary.frozen():  # one set of effective atoms for the flow and the synthesis
             events = self.model.sample_placement(
-                cond, 1, noise=noise, temperature=self.config.sample_temperature
+                cond,
+                n,
+                noise=noise,
+                temperature=self.config.sample_temperature,
+                start=self._chunk_start(batch),
+                start_weight=self.config.decode_start,
+                continuity=self.config.decode_continuity,
             )
-            x = self.model.decode(events, cond)
+            x = self.model.decode(events, cond.repeat_interleave(n, dim=0))
+        if n > 1:  # the candidates' medoid: the chunk the samples agree on
+            rows = torch.arange(cond.shape[0], device=x.device)
+            pick = medoid(x.unflatten(0, (-1, n)))
+            events, x = events.unflatten(0, (-1, n))[rows, pick], x.unflatten(0, (-1, n))[rows, pick]
         self._last_placement, self._last_events = events, None
         return self._from_model_frame(x, batch)
 
@@ -213,7 +229,10 @@ class SFMPolicy(PreTrainedPolicy):
         self._queues = populate_queues(self._queues, batch)
         if not self._queues[ACTION]:
             chunk = self.predict_action_chunk(batch, noise=noise)
-            self._queues[ACTION].extend(chunk[:, : self.config.n_action_steps].transpose(0, 1))
+            n = self.config.n_action_steps
+            self._queues[ACTION].extend(chunk[:, :n].transpose(0, 1))
+            # the plan's next action (its last when the whole chunk runs): where the next chunk starts
+            self._planned_next = chunk[:, min(n, chunk.shape[1] - 1)]
         return self._queues[ACTION].popleft()
 
     # ------------------------------------------------------------------------------ adapters
@@ -257,6 +276,22 @@ class SFMPolicy(PreTrainedPolicy):
     def _anchor(self, batch: dict[str, Tensor]) -> Tensor | None:
         """``(B, A)``: the current normalized state when actions are composed relative to it, else None."""
         return self._steps(batch, OBS_STATE, 1)[:, -1] if self.config.relative_actions else None
+
+    def _chunk_start(self, batch: dict[str, Tensor]) -> Tensor | None:
+        """``(B, A)`` in the model's frame: where the next chunk should begin (``decode_start``), the
+        previous chunk's next planned action, or at an episode's first chunk the current state when
+        actions are relative to it; None when not priced or nothing is known."""
+        if not self.config.decode_start:
+            return None
+        anchor = self._anchor(batch)
+        reference = self._planned_next
+        if reference is None or (anchor is not None and reference.shape[0] != anchor.shape[0]):
+            reference = anchor  # nothing planned for this batch: begin where the state is
+        if reference is None:
+            return None
+        # step 0 of the model's frame is (a_0 - anchor) / frame_scale in every action frame
+        start = reference if anchor is None else reference - anchor
+        return (start / self.frame_scale).to(self.model.dictionary.atoms.dtype)
 
     def _to_model_frame(self, actions: Tensor, batch: dict[str, Tensor]) -> Tensor:
         """``(B, T, A)`` normalized actions to the model's ``(B, A, T)``: minus the anchor, per-step
