@@ -38,6 +38,17 @@ def pusht_dataset(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="session")
+def sfm_checkpoint(pusht_dataset, tmp_path_factory) -> Path:
+    """A tiny SFM policy trained 4 steps by lerobot-train on ``pusht_dataset`` (chunk 8, 4 actions
+    per chunk, 8 atoms): its ``pretrained_model`` folder."""
+    from test_policy import SMALL_CLI, run, train_cmd
+
+    tmp = tmp_path_factory.mktemp("sfm_train")
+    run(train_cmd(pusht_dataset, tmp / "train", 4, "--policy.type=sfm", *SMALL_CLI), tmp)
+    return tmp / "train" / "checkpoints" / "last" / "pretrained_model"
+
+
+@pytest.fixture(scope="session")
 def pusht_pixels_dataset(tmp_path_factory) -> Path:
     """PushT's first 2 episodes converted once per session with rendered 96x96 frames."""
     from test_pusht_data import pixels_dataset

@@ -140,3 +140,37 @@ def test_table_gives_each_mean_with_its_standard_error_and_the_best_episode(tmp_
     assert listed[3].startswith(f"| {info} | 0.500 ± 0.208 |")
     with pytest.raises(SystemExit, match="lerobot-eval --output_dir"):
         script("summarize_evals").summary([tmp_path / "missing"])
+
+
+@pytest.mark.slow
+def test_chunk_errors_measure_the_policys_chunks_against_the_demonstrations(sfm_checkpoint, pusht_dataset):
+    """scripts/chunk_errors.py on a lerobot-train checkpoint: every row, and one checked by hand."""
+    import numpy as np
+    import torch
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    chunk_errors = script("chunk_errors")
+    argv = ["--policy-path", str(sfm_checkpoint), "--root", str(pusht_dataset), "--repo-id", REPO_ID]
+    rows = chunk_errors.main([*argv, "--frames", "32", "--set", "sample_temperature=0,chunk_candidates=2"])
+    assert [r["chunk"] for r in rows] == [
+        "hold the current state",
+        "constant velocity",
+        "the atoms' composition of the demonstrated chunk",
+        "sampled chunk (checkpoint's settings)",
+        "sampled chunk (sample_temperature=0.0, chunk_candidates=2)",
+    ]
+    assert all(np.isfinite(v) and v >= 0 for r in rows for k, v in r.items() if k != "chunk")
+    # holding the state at step 0, by hand: the first action against the last observed state, both
+    # min/max-normalized to [-1, 1] with the dataset's stats (the policy's normalization of both)
+    ds = LeRobotDataset(REPO_ID, root=pusht_dataset)
+    picks = np.random.default_rng(0).choice(len(ds), 32, replace=False)
+    lo, hi = (torch.as_tensor(ds.meta.stats["action"][k]) for k in ("min", "max"))
+    slo, shi = (torch.as_tensor(ds.meta.stats["observation.state"][k]) for k in ("min", "max"))
+    gaps = [
+        ((ds[int(i)]["action"] - lo) / (hi - lo) - (ds[int(i)]["observation.state"] - slo) / (shi - slo)) * 2
+        for i in picks
+    ]
+    expected = float(torch.stack(gaps).pow(2).sum(-1).mean())
+    assert rows[0]["step 0"] == pytest.approx(expected, rel=1e-4)
+    with pytest.raises(SystemExit):
+        chunk_errors.main([*argv, "--set", "guidance=2"])  # not an inference field of the policy

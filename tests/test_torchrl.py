@@ -17,7 +17,7 @@ pytest.importorskip("torchrl")
 from lerobot_policy_sfm import SFMConfig, SFMPolicy, make_sfm_pre_post_processors  # noqa: E402
 from lerobot_policy_sfm.torchrl_sfm import SFMActor, SFMLoss, load_sfm  # noqa: E402
 from tensordict import TensorDict  # noqa: E402
-from test_policy import SMALL, SMALL_CLI, eval_cmd, features, run, train_cmd  # noqa: E402
+from test_policy import SMALL, eval_cmd, features, run  # noqa: E402
 from test_pusht_data import REPO_ID  # noqa: E402
 from torchrl.envs.utils import ExplorationType, set_exploration_type  # noqa: E402
 
@@ -29,12 +29,9 @@ EPISODE_LENGTH = 50
 EPISODES = 2
 
 
-@pytest.fixture(scope="session")
-def checkpoint(pusht_dataset, tmp_path_factory) -> Path:
-    """A tiny SFM policy trained 4 steps by lerobot-train (chunk 8, 4 actions per chunk, 8 atoms)."""
-    tmp = tmp_path_factory.mktemp("torchrl_train")
-    run(train_cmd(pusht_dataset, tmp / "train", 4, "--policy.type=sfm", *SMALL_CLI), tmp)
-    return tmp / "train" / "checkpoints" / "last" / "pretrained_model"
+@pytest.fixture
+def checkpoint(sfm_checkpoint) -> Path:
+    return sfm_checkpoint
 
 
 def untrained(seed: int = 0):

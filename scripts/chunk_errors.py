@@ -1,0 +1,143 @@
+"""Offline chunk errors of an SFM checkpoint: how far its chunks lie from the demonstrated ones.
+
+    python scripts/chunk_errors.py --policy-path runs/b1_base/sfm/train/checkpoints/last/pretrained_model \
+        --root data/pusht_sfm --set sample_temperature=0 --set decode_continuity=4,decode_start=4 \
+        --set chunk_candidates=8
+
+On ``--frames`` frames drawn at random (``--seed``) from a LeRobotDataset (local root or Hub id),
+each with the policy's observation steps and its demonstrated action chunk, prints the squared error
+per step in the policy's normalized action units over the first ``n_action_steps`` (what runs
+before the policy replans), over the whole chunk, and at step 0, of:
+
+- holding the current state, and continuing its last velocity (when actions live in the state's
+  space, ``action_frame`` relative or displacement): what a chunk has to beat to carry information;
+- the dictionary's own composition of the demonstrated chunk (its placement inferred from the
+  chunk itself): how well the atoms can say it;
+- the policy's sampled chunks, once with the checkpoint's inference settings and once per ``--set``
+  (comma-separated ``field=value`` of ``sample_temperature``, ``decode_continuity``,
+  ``decode_start``, ``chunk_candidates``). Each chunk is an episode's first (no earlier plan).
+
+Frames of the training set measure fit, not closed-loop success: the policy is not rolled out, so
+states its own actions lead to are not seen (``lerobot-eval`` is the closed-loop measure).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+from pathlib import Path
+
+INFERENCE_FIELDS = {
+    "sample_temperature": float,
+    "decode_continuity": float,
+    "decode_start": float,
+    "chunk_candidates": int,
+}
+
+
+def parse_settings(text: str) -> dict:
+    """``"a=1,b=2"`` to ``{"a": 1.0, "b": 2.0}`` over :data:`INFERENCE_FIELDS`, naming a bad field."""
+    settings = {}
+    for item in text.split(","):
+        name, sep, value = item.partition("=")
+        name = name.strip()
+        if not sep or name not in INFERENCE_FIELDS:
+            raise argparse.ArgumentTypeError(
+                f"--set takes comma-separated field=value of {sorted(INFERENCE_FIELDS)}, got {item!r}"
+            )
+        settings[name] = INFERENCE_FIELDS[name](value)
+    return settings
+
+
+def step_errors(pred, target, valid):
+    """Squared error per step ``(B, T)``, summed over the action dims, zero on padded steps."""
+    return ((pred - target) ** 2).sum(-1) * valid
+
+
+def summarize(errors, valid, n_action_steps: int) -> tuple[float, float, float]:
+    """(first ``n_action_steps`` steps, whole chunk, step 0) means of ``errors`` over valid steps."""
+    head = slice(0, n_action_steps)
+    return (
+        float(errors[:, head].sum() / valid[:, head].sum().clamp(min=1)),
+        float(errors.sum() / valid.sum().clamp(min=1)),
+        float(errors[:, 0].sum() / valid[:, 0].sum().clamp(min=1)),
+    )
+
+
+def main(argv: list[str] | None = None) -> list[dict]:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--policy-path", type=Path, required=True, help="a pretrained_model folder")
+    parser.add_argument("--root", type=Path, default=None, help="a local LeRobotDataset root")
+    parser.add_argument("--repo-id", default=None, help="dataset repo id (default: the checkpoint's)")
+    parser.add_argument("--frames", type=int, default=256)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--set", dest="settings", type=parse_settings, action="append", default=[])
+    args = parser.parse_args(argv)
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+    import numpy as np
+    import torch
+    from lerobot.datasets.factory import resolve_delta_timestamps
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
+    from lerobot.utils.constants import ACTION, OBS_STATE
+    from lerobot_policy_sfm.torchrl_sfm import load_sfm
+
+    policy, pre, _ = load_sfm(args.policy_path)
+    cfg = policy.config
+    repo_id = args.repo_id or cfg.dataset_repo_id
+    if repo_id is None:
+        parser.error("the checkpoint records no dataset: pass --repo-id (and --root for a local one)")
+    meta = LeRobotDatasetMetadata(repo_id, root=args.root)
+    dataset = LeRobotDataset(repo_id, root=args.root, delta_timestamps=resolve_delta_timestamps(cfg, meta))
+    if args.frames > len(dataset):
+        parser.error(f"--frames {args.frames} is more than the dataset's {len(dataset)} frames")
+    picks = np.random.default_rng(args.seed).choice(len(dataset), args.frames, replace=False)
+    items = [dataset[int(i)] for i in picks]
+    keys = [*policy.state_keys, *policy.image_keys, ACTION]
+    batch = pre({k: torch.stack([item[k] for item in items]) for k in keys})
+    valid = ~torch.stack([item[f"{ACTION}_is_pad"] for item in items])
+    actions = batch[ACTION]
+    observations = {k: v for k, v in batch.items() if k != ACTION}
+    n = cfg.n_action_steps
+
+    rows = []
+
+    def add(name: str, chunk) -> None:
+        first, whole, step0 = summarize(step_errors(chunk, actions, valid), valid, n)
+        rows.append({"chunk": name, f"first {n} steps": first, "whole chunk": whole, "step 0": step0})
+
+    if cfg.relative_actions:
+        state = observations[OBS_STATE]
+        add("hold the current state", state[:, -1:].expand_as(actions))
+        if state.shape[1] > 1:
+            velocity = state[:, -1] - state[:, -2]
+            steps = torch.arange(1, actions.shape[1] + 1, dtype=actions.dtype)[None, :, None]
+            add("constant velocity", state[:, -1:] + velocity[:, None] * steps)
+    with torch.no_grad():
+        model = policy.model
+        x = policy._to_model_frame(actions, observations)
+        composed = model.decode(model.infer_placement(x, valid, sample=False), policy._context(observations))
+        add(
+            "the atoms' composition of the demonstrated chunk",
+            policy._from_model_frame(composed, observations),
+        )
+        for settings in [{}, *args.settings]:
+            policy.config = dataclasses.replace(cfg, **settings)  # checked as a config is
+            torch.manual_seed(args.seed)
+            policy.reset()
+            label = ", ".join(f"{k}={v}" for k, v in settings.items()) or "checkpoint's settings"
+            add(f"sampled chunk ({label})", policy.predict_action_chunk(observations))
+
+    print(f"{args.frames} frames of {repo_id} (seed {args.seed}); squared error per step, normalized units")
+    print()
+    columns = list(rows[0])
+    print("| " + " | ".join(columns) + " |")
+    print("|" + "---|" * len(columns))
+    for row in rows:
+        print(f"| {row['chunk']} | " + " | ".join(f"{row[c]:.4f}" for c in columns[1:]) + " |")
+    return rows
+
+
+if __name__ == "__main__":
+    main()
