@@ -102,22 +102,23 @@ class ConditionedTransformer(nn.Module):
         self.norm_out = nn.LayerNorm(dim, elementwise_affine=False)
         self.modulation_out = nn.Linear(dim, 2 * dim)
         self.head = nn.Linear(dim, out_features)
+        self.context_token = None  # see add_context_token
         for layer in (self.modulation_out, self.head):
             nn.init.zeros_(layer.weight)
             nn.init.zeros_(layer.bias)
 
-    def condition(
-        self, time: Tensor, context: Tensor | None, drop: Tensor | None, valid_len: Tensor
-    ) -> Tensor:
-        """``(B, dim)`` AdaLN condition from the time embedding, context (or null where ``drop``) and
-        timeline length."""
-        c = time + self.timeline(sinusoidal(valid_len, self.dim, 2 * self.length))
+    def add_context_token(self) -> None:
+        """Register ``context_token``: the context also enters as one more token that every token
+        attends to (beside the AdaLN modulation, which scales and shifts all tokens alike). Call it
+        after every other layer, so that a seed gives the other layers the weights it gave before."""
+        self.context_token = nn.Linear(self.dim, self.dim)
+
+    def context_embedding(self, context: Tensor | None, drop: Tensor | None, batch: int) -> Tensor:
+        """``(B, dim)``: the embedded context, or the learned null context (none, or where ``drop``)."""
         if context is None or self.context is None:
-            return c + self.null_context
+            return self.null_context.expand(batch, -1)
         h = self.context(context)
-        if drop is not None:
-            h = torch.where(drop[:, None], self.null_context.expand_as(h), h)
-        return c + h
+        return h if drop is None else torch.where(drop[:, None], self.null_context.expand_as(h), h)
 
     def features(
         self,
@@ -129,12 +130,16 @@ class ConditionedTransformer(nn.Module):
     ) -> Tensor:
         """``(B, N, dim)`` tokens (time embedding not yet added) through the blocks, normalised and
         modulated: what ``head`` reads."""
-        cond = self.condition(time, context, drop, valid_len)
+        h = self.context_embedding(context, drop, tokens.shape[0])
+        cond = time + self.timeline(sinusoidal(valid_len, self.dim, 2 * self.length)) + h
+        n = tokens.shape[1]
         tokens = tokens + time[:, None]
+        if self.context_token is not None:
+            tokens = torch.cat([tokens, self.context_token(h)[:, None]], 1)
         for block in self.blocks:
             tokens = block(tokens, cond)
         shift, scale = self.modulation_out(cond)[:, None].chunk(2, dim=-1)
-        return self.norm_out(tokens) * (1 + scale) + shift
+        return self.norm_out(tokens[:, :n]) * (1 + scale) + shift
 
 
 class VelocityNet(ConditionedTransformer):
@@ -146,6 +151,7 @@ class VelocityNet(ConditionedTransformer):
         dim, depth, heads: transformer size.
         cond_dim: size of the context vector ``h`` (0: unconditional only).
         time_tokens: add one token per time step beside the atom tokens (see below).
+        context_token: the context also enters as a token (:meth:`add_context_token`).
 
     With ``time_tokens``, step ``t``'s token is the sum of the embeddings of the atoms whose onset
     probability sits in column ``t`` (``Z_t[:, t]^T`` times the atom tokens) plus a position
@@ -165,6 +171,7 @@ class VelocityNet(ConditionedTransformer):
         heads: int = 4,
         cond_dim: int = 0,
         time_tokens: bool = False,
+        context_token: bool = False,
     ) -> None:
         super().__init__()
         self.length, self.dim = length, dim
@@ -183,6 +190,8 @@ class VelocityNet(ConditionedTransformer):
             self.step_head = nn.Linear(dim, dim)
             nn.init.zeros_(self.step_head.weight)
             nn.init.zeros_(self.step_head.bias)
+        if context_token:
+            self.add_context_token()
 
     def forward(
         self,

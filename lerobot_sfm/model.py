@@ -82,6 +82,9 @@ class SFMModelConfig:
         time_tokens: give the velocity network one token per time step beside the atom tokens
             (:class:`lerobot_sfm.flow.VelocityNet`), so attention sees event order along the
             timeline; measured no better on B3 and B5 (``docs/benchmarks.md``), hence off.
+        context_token: the context ``h`` also enters the velocity network as one more token that
+            the atom tokens attend to, beside METHOD's AdaLN modulation (which scales and shifts
+            every atom token alike, so relating the context to one atom's shape is left to the MLPs).
         flow_output: what the velocity network's head gives. ``"velocity"``: ``v`` itself, trained by
             regression on ``R - Z_0`` (METHOD's objective). ``"posterior"``: at every step, logits
             over "atom j starts here" and "no onset" (fixed at 0); their softmax is the posterior
@@ -127,6 +130,7 @@ class SFMModelConfig:
     detach_target: bool = False
     null_weight: float = 0.25
     time_tokens: bool = False
+    context_token: bool = False
     flow_output: str = "velocity"
     residual: bool = False
     energy: EnergyWeights = field(default_factory=EnergyWeights)
@@ -412,6 +416,7 @@ class SFMModel(nn.Module):
             c.heads,
             cond_dim=c.dim if c.cond_dim else 0,
             time_tokens=c.time_tokens,
+            context_token=c.context_token,
         )
         self.residual = (
             ResidualCorrection(c.channels, c.dim if c.cond_dim else 0, c.encoder_hidden)

@@ -202,6 +202,32 @@ def test_time_tokens_start_as_the_atom_token_network_and_treat_atoms_alike():
         assert (velocity(model, z, t, cond) - v).abs().max() > 1e-3  # they were acting
 
 
+def test_context_token_is_registered_last_and_carries_the_context():
+    """The other layers get the seed's weights as without it; once the gates open, the velocity
+    depends on the token (the context reaching the atoms through attention), and a dropped context
+    enters the token as the null context."""
+    z, t, cond = torch.randn(3, 8, 16), torch.rand(3), torch.randn(3, 4)
+    nets = {}
+    for flag in (False, True):
+        torch.manual_seed(0)
+        nets[flag] = small_model(context_token=flag)
+    plain, with_token = (nets[flag].state_dict() for flag in (False, True))
+    assert set(with_token) - set(plain) == {"velocity.context_token.weight", "velocity.context_token.bias"}
+    assert all(torch.equal(plain[k], with_token[k]) for k in plain)
+    model = nets[True]
+    with torch.no_grad():
+        for p in model.velocity.parameters():
+            p.add_(0.1 * torch.randn_like(p))
+        v = velocity(model, z, t, cond)
+        model.velocity.context_token.weight.zero_()
+        model.velocity.context_token.bias.zero_()
+        assert (velocity(model, z, t, cond) - v).abs().max() > 1e-3, "the token was acting"
+        d, h = model.dictionary, model.encode_context(cond)
+        every = torch.ones(3, dtype=torch.bool)
+        dropped = model.velocity(z, t, d.soft_widths(), d.effective_atoms(), h, every)
+        assert torch.equal(dropped, model.velocity(z, t, d.soft_widths(), d.effective_atoms(), None))
+
+
 def test_atom_usage_counts_owned_steps():
     model = small_model(init_rate=0.5)
     x, _ = batch()

@@ -86,11 +86,17 @@ def test_config_defaults_and_delta_indices():
 def test_model_options_reach_the_model():
     """The policy's flow and residual switches are the SFMModel's, not just config fields."""
     changed = dict(
-        residual=True, detach_target=True, time_tokens=True, placement="tiling", flow_output="posterior"
+        residual=True,
+        detach_target=True,
+        time_tokens=True,
+        context_token=True,
+        placement="tiling",
+        flow_output="posterior",
     )
     for kw in (dict(), changed):
         model = make_policy(**kw).model
-        for name in ("residual", "detach_target", "time_tokens"):
+        assert (model.velocity.context_token is not None) == kw.get("context_token", False)
+        for name in ("residual", "detach_target", "time_tokens", "context_token"):
             assert getattr(model.config, name) == kw.get(name, False), name
         assert model.config.placement == kw.get("placement", "encoder")
         assert model.config.flow_output == kw.get("flow_output", "velocity")

@@ -72,6 +72,8 @@ class SFMConfig(PreTrainedConfig):
             (batched). Default 1 (the single sample).
         time_tokens: give the flow's velocity network one token per chunk step beside its atom
             tokens (``SFMModelConfig.time_tokens``). Default False.
+        context_token: the observation context also enters the flow's network as a token the atom
+            tokens attend to, beside AdaLN (``SFMModelConfig.context_token``). Default False.
         flow_output: ``"velocity"``, the flow's network regresses the velocity (METHOD's objective);
             ``"posterior"``, it gives per-step logits over which atom starts there (or none), trained
             with cross-entropy, and the velocity follows from their softmax; ``"endpoint"``, it gives
@@ -142,6 +144,7 @@ class SFMConfig(PreTrainedConfig):
     decode_start: float = 0.0
     chunk_candidates: int = 1
     time_tokens: bool = False
+    context_token: bool = False
     flow_output: str = "velocity"
     residual: bool = False
     detach_target: bool = False

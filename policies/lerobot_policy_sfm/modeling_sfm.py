@@ -91,6 +91,7 @@ class SFMPolicy(PreTrainedPolicy):
                 sampler=config.sampler,
                 flow_draws=config.flow_draws,
                 time_tokens=config.time_tokens,
+                context_token=config.context_token,
                 flow_output=config.flow_output,
                 residual=config.residual,
                 detach_target=config.detach_target,
