@@ -15,7 +15,9 @@ before the policy replans), over the whole chunk, and at step 0, of:
   chunk itself): how well the atoms can say it;
 - the policy's sampled chunks, once with the checkpoint's inference settings and once per ``--set``
   (comma-separated ``field=value`` of ``sample_temperature``, ``decode_continuity``,
-  ``decode_start``, ``chunk_candidates``). Each chunk is an episode's first (no earlier plan).
+  ``decode_start``, ``chunk_candidates``). Each chunk is an episode's first (no earlier plan);
+- the same sampling (the checkpoint's settings) from another frame's observation, and from none
+  (the flow's null context): how much the chunks owe to what the policy observes.
 
 Frames of the training set measure fit, not closed-loop success: the policy is not rolled out, so
 states its own actions lead to are not seen (``lerobot-eval`` is the closed-loop measure).
@@ -128,6 +130,21 @@ def main(argv: list[str] | None = None) -> list[dict]:
             policy.reset()
             label = ", ".join(f"{k}={v}" for k, v in settings.items()) or "checkpoint's settings"
             add(f"sampled chunk ({label})", policy.predict_action_chunk(observations))
+        policy.config = cfg
+        # does the flow use its observation? the same sampling, the context of another frame / none
+        context = policy._context(observations)
+        shuffled = context[torch.randperm(len(context), generator=torch.Generator().manual_seed(args.seed))]
+        for name, row_context, guidance in [
+            ("another frame's observation as context", shuffled, None),
+            ("no observation: the null context, guidance 0", context, 0.0),
+        ]:
+            torch.manual_seed(args.seed)
+            with model.dictionary.frozen():
+                events = model.sample_placement(
+                    row_context, 1, temperature=cfg.sample_temperature, guidance=guidance
+                )
+                chunk = policy._from_model_frame(model.decode(events, row_context), observations)
+            add(f"sampled chunk, {name}", chunk)
 
     print(f"{args.frames} frames of {repo_id} (seed {args.seed}); squared error per step, normalized units")
     print()

@@ -158,6 +158,8 @@ def test_chunk_errors_measure_the_policys_chunks_against_the_demonstrations(sfm_
         "the atoms' composition of the demonstrated chunk",
         "sampled chunk (checkpoint's settings)",
         "sampled chunk (sample_temperature=0.0, chunk_candidates=2)",
+        "sampled chunk, another frame's observation as context",
+        "sampled chunk, no observation: the null context, guidance 0",
     ]
     assert all(np.isfinite(v) and v >= 0 for r in rows for k, v in r.items() if k != "chunk")
     # holding the state at step 0, by hand: the first action against the last observed state, both
