@@ -628,6 +628,8 @@ class SFMModel(nn.Module):
         """
         if start_weight < 0 or continuity < 0:
             raise ValueError(f"start_weight and continuity must be >= 0, got {start_weight}, {continuity}")
+        if (start_weight or continuity) and self.config.placement != "tiling":
+            raise ValueError("start_weight and continuity price the tiling's chain: use placement='tiling'")
         with self.dictionary.frozen():  # the atoms do not change between network steps
             z1, onsets = sample_flow(self, self.dictionary.num_atoms, cond, num_samples, **options)
             if self.config.placement == "tiling":

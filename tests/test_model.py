@@ -344,6 +344,8 @@ def test_sampling_bad_inputs_raise_value_errors():
         tiling.sample_placement(cond, 1, start=torch.zeros(2, 3), start_weight=1.0)
     with pytest.raises(ValueError, match="must be >= 0"):
         tiling.sample_placement(cond, 1, continuity=-1.0)
+    with pytest.raises(ValueError, match="price the tiling's chain"):
+        model.sample_placement(cond, 1, continuity=1.0)  # the encoder's placement is thresholded
 
 
 def test_same_seed_same_loss_and_samples():

@@ -136,8 +136,9 @@ def test_learn_atoms_false_holds_the_seeded_dictionary_while_the_flow_trains():
         (dict(flow_output="endpoint", sampler="heun"), "sampler='euler' only"),
         (dict(placement="table"), "placement"),
         (dict(flow_draws=0), "flow_draws must be an integer >= 1"),
-        (dict(decode_start=-1.0), "decode_continuity and decode_start must be >= 0"),
-        (dict(decode_continuity=-1.0), "decode_continuity and decode_start must be >= 0"),
+        (dict(decode_start=-1.0, placement="tiling"), "decode_continuity and decode_start must be >= 0"),
+        (dict(decode_continuity=1.0), "price the tiling's chain"),
+        (dict(decode_continuity=-1.0, placement="tiling"), "must be >= 0"),
         (dict(chunk_candidates=0), "chunk_candidates must be an integer >= 1"),
     ],
 )

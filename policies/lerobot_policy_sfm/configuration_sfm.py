@@ -200,6 +200,11 @@ class SFMConfig(PreTrainedConfig):
                 f"decode_continuity and decode_start must be >= 0 (0: not priced), got "
                 f"{self.decode_continuity} and {self.decode_start}"
             )
+        if (self.decode_continuity or self.decode_start) and self.placement != "tiling":
+            raise ValueError(
+                "decode_continuity and decode_start price the tiling's chain: set placement='tiling' "
+                f"or leave them at 0 (placement is {self.placement!r})"
+            )
         if (
             isinstance(self.chunk_candidates, bool)
             or not isinstance(self.chunk_candidates, int)

@@ -208,7 +208,7 @@ class SFMPolicy(PreTrainedPolicy):
                 n,
                 noise=noise,
                 temperature=self.config.sample_temperature,
-                start=self._chunk_start(batch),
+                start=self._chunk_start(batch, cond.shape[0]),
                 start_weight=self.config.decode_start,
                 continuity=self.config.decode_continuity,
             )
@@ -278,15 +278,15 @@ class SFMPolicy(PreTrainedPolicy):
         """``(B, A)``: the current normalized state when actions are composed relative to it, else None."""
         return self._steps(batch, OBS_STATE, 1)[:, -1] if self.config.relative_actions else None
 
-    def _chunk_start(self, batch: dict[str, Tensor]) -> Tensor | None:
-        """``(B, A)`` in the model's frame: where the next chunk should begin (``decode_start``), the
-        previous chunk's next planned action, or at an episode's first chunk the current state when
-        actions are relative to it; None when not priced or nothing is known."""
+    def _chunk_start(self, batch: dict[str, Tensor], rows: int) -> Tensor | None:
+        """``(rows, A)`` in the model's frame: where the next chunk should begin (``decode_start``),
+        the previous chunk's next planned action, or at an episode's first chunk the current state
+        when actions are relative to it; None when not priced or nothing is known."""
         if not self.config.decode_start:
             return None
         anchor = self._anchor(batch)
         reference = self._planned_next
-        if reference is None or (anchor is not None and reference.shape[0] != anchor.shape[0]):
+        if reference is None or reference.shape[0] != rows:
             reference = anchor  # nothing planned for this batch: begin where the state is
         if reference is None:
             return None
