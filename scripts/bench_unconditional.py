@@ -224,10 +224,11 @@ class Frame:
 
 
 @torch.no_grad()
-def generate(model, lengths: Tensor, frame: Frame) -> list[Tensor]:
-    """Unconditional trajectories of the given lengths, cropped and back in physical units."""
+def generate(model, lengths: Tensor, frame: Frame, **options) -> list[Tensor]:
+    """Unconditional trajectories of the given lengths, cropped and back in physical units
+    (``options``: the model's sampling options, e.g. the tiling's ``continuity``)."""
     model.eval()
-    y = model.generate(None, len(lengths), batch_size=1, valid_len=lengths.float())[0]  # (n, C, L)
+    y = model.generate(None, len(lengths), batch_size=1, valid_len=lengths.float(), **options)[0]  # (n, C, L)
     return crop(frame.to_physical(y, lengths), lengths)
 
 
@@ -288,6 +289,14 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument(
         "--draws", type=int, help="independent generations per fraction (default 5; --smoke 2)"
     )
+    parser.add_argument(
+        "--decode-continuity",
+        type=float,
+        nargs="+",
+        default=[0.0],
+        help="tiling methods: one row per weight of the continuity between neighbouring atoms in the "
+        "choice of the sampled chain (SFMModel.sample_placement's continuity), from the same training",
+    )
     add_run_args(
         parser,
         outputs="results.json, results.md, generated.png",
@@ -342,18 +351,23 @@ def main(argv: list[str] | None = None) -> dict:
         model = build(method, channels, length, frame.name, args)
         train_s = train(model, frame.to_model(x, valid), valid, args, progress)
         models[name] = model.config.to_dict()
-        row = {"method": name, "frame": frame.name, "jsd": {}, "jsd_std": {}, "train_s": train_s}
-        for f, n in zip(FRACTIONS, counts, strict=True):
-            vals = []
-            for d in range(args.draws):
-                torch.manual_seed(args.seed + 7 + 1000 * d + n)
-                gen = generate(model, draw_lengths(n, d), frame)
-                vals.append(histogram_jsd(real, gen, args.bins))
-                if f == FRACTIONS[-1] and d == 0:
-                    shown[name] = gen
-            row["jsd"][str(f)], row["jsd_std"][str(f)] = _mean_std(vals)
-        rows.append(row)
-        print(f"[{name}] {json.dumps({k: v for k, v in row.items() if k != 'method'})}", flush=True)
+        tiling = isinstance(model, SFMModel) and model.config.placement == "tiling"
+        for weight in args.decode_continuity if tiling else [0.0]:
+            row_name = f"{name}, continuity {weight:g}" if weight else name
+            row = {"method": row_name, "frame": frame.name, "jsd": {}, "jsd_std": {}, "train_s": train_s}
+            for f, n in zip(FRACTIONS, counts, strict=True):
+                vals = []
+                for d in range(args.draws):
+                    torch.manual_seed(args.seed + 7 + 1000 * d + n)
+                    gen = generate(
+                        model, draw_lengths(n, d), frame, **({"continuity": weight} if weight else {})
+                    )
+                    vals.append(histogram_jsd(real, gen, args.bins))
+                    if f == FRACTIONS[-1] and d == 0:
+                        shown[row_name] = gen
+                row["jsd"][str(f)], row["jsd_std"][str(f)] = _mean_std(vals)
+            rows.append(row)
+            print(f"[{row_name}] {json.dumps({k: v for k, v in row.items() if k != 'method'})}", flush=True)
         if isinstance(model, SFMModel):
             reconstructions.append(
                 subsample_row(f"{name}, reconstructions", reconstruct(model, x, valid, frame))
@@ -395,6 +409,7 @@ def main(argv: list[str] | None = None) -> dict:
         "batch_size": args.batch_size,
         "lr": args.lr,
         "models": models,
+        "decode_continuity": args.decode_continuity,
         "seed": args.seed,
         "threads": args.threads,
     }

@@ -138,6 +138,17 @@ def test_b5_sfm_variants_build_the_options_they_name():
         assert (model.residual is not None) == model.config.residual, method
 
 
+def test_b5_decode_continuity_adds_rows_for_the_tiling_from_the_same_training(tmp_path):
+    b5 = script("bench_unconditional")
+    argv = ["--out", str(tmp_path), "--smoke", "--methods", "sfm-tiling", "dense", "--frames", "goal"]
+    rows = {r["method"]: r for r in b5.main([*argv, "--decode-continuity", "0", "4"])["results"]}
+    plain, smooth = rows["sfm-tiling (goal)"], rows["sfm-tiling (goal), continuity 4"]
+    assert smooth["train_s"] == plain["train_s"], "one training, two ways of choosing its chains"
+    assert smooth["jsd"] != plain["jsd"], "the continuity changes the generated chains"
+    assert not any(name.startswith("dense") and "continuity" in name for name in rows), "tiling only"
+    assert {"dense (goal)", "sfm-tiling (goal), reconstructions"} <= set(rows)
+
+
 @pytest.mark.parametrize("name", ["displacement", "absolute", "goal"])
 def test_b5_frames_round_trip_trajectories_of_different_lengths(name):
     b5 = script("bench_unconditional")
