@@ -216,9 +216,12 @@ def test_predict_chunk_and_select_action_queue():
     assert len(calls) == 2, "a new chunk every n_action_steps (4) calls"
 
 
-def test_chunk_candidates_give_the_medoid_of_that_many_sampled_chunks():
+@pytest.mark.parametrize("frame", ["relative", "displacement"])
+def test_chunk_candidates_give_the_medoid_of_that_many_sampled_chunks(frame):
+    """The medoid of the chunks as actions, whatever frame the model composes them in."""
     obs = observation(train_batch(seed=3))
-    single, several = make_policy().eval(), make_policy(chunk_candidates=3).eval()  # the same weights
+    single = make_policy(action_frame=frame).eval()
+    several = make_policy(action_frame=frame, chunk_candidates=3).eval()  # the same weights
     noise = torch.randn(4 * 3, 8, 8)  # the candidates of one observation are consecutive rows
     each = torch.stack([single.predict_action_chunk(obs, noise=noise[i::3]) for i in range(3)], 1)
     expected = each[torch.arange(4), medoid(each)]

@@ -215,7 +215,10 @@ class SFMPolicy(PreTrainedPolicy):
             x = self.model.decode(events, cond.repeat_interleave(n, dim=0))
         if n > 1:  # the candidates' medoid: the chunk the samples agree on
             rows = torch.arange(cond.shape[0], device=x.device)
-            pick = medoid(x.unflatten(0, (-1, n)))
+            candidates = x.unflatten(0, (-1, n))
+            # compared as actions: the displacement frame's moves summed up (the anchor is common)
+            paths = candidates.cumsum(-1) if self.config.action_frame == "displacement" else candidates
+            pick = medoid(paths)
             events, x = events.unflatten(0, (-1, n))[rows, pick], x.unflatten(0, (-1, n))[rows, pick]
         self._last_placement, self._last_events = events, None
         return self._from_model_frame(x, batch)
