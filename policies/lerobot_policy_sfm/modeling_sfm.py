@@ -212,14 +212,13 @@ class SFMPolicy(PreTrainedPolicy):
                 start_weight=self.config.decode_start,
                 continuity=self.config.decode_continuity,
             )
-            x = self.model.decode(events, cond.repeat_interleave(n, dim=0))
+            x = self.model.decode(events, cond if n == 1 else cond.repeat_interleave(n, dim=0))
         if n > 1:  # the candidates' medoid: the chunk the samples agree on
             rows = torch.arange(cond.shape[0], device=x.device)
-            candidates = x.unflatten(0, (-1, n))
+            events, x = events.unflatten(0, (-1, n)), x.unflatten(0, (-1, n))
             # compared as actions: the displacement frame's moves summed up (the anchor is common)
-            paths = candidates.cumsum(-1) if self.config.action_frame == "displacement" else candidates
-            pick = medoid(paths)
-            events, x = events.unflatten(0, (-1, n))[rows, pick], x.unflatten(0, (-1, n))[rows, pick]
+            pick = medoid(x.cumsum(-1) if self.config.action_frame == "displacement" else x)
+            events, x = events[rows, pick], x[rows, pick]
         self._last_placement, self._last_events = events, None
         return self._from_model_frame(x, batch)
 
