@@ -1,4 +1,5 @@
-"""The training loop every entry point shares: AdamW, warm-up then cosine decay, clipping, a bar."""
+"""The training loop every entry point shares: AdamW, warm-up then cosine decay, clipping, a bar;
+and the moving average of weights a policy can sample with."""
 
 from __future__ import annotations
 
@@ -10,6 +11,27 @@ from torch import Tensor, nn
 from tqdm.auto import tqdm
 
 LossFn = Callable[[int], tuple[Tensor, dict[str, Tensor]]]
+
+
+def ema_decay_at(updates: int, max_decay: float, power: float = 0.75) -> float:
+    """The moving average's decay at its ``updates``-th update: ``1 - (1 + updates) ** -power``, capped
+    at ``max_decay``. 0 at the first update (the average starts as a copy), so early weights, far
+    from any optimum, leave it quickly; 0.9975 after 3000 (the warm-up of diffusion_policy's EMA)."""
+    if not 0 <= max_decay < 1:
+        raise ValueError(f"the moving average's decay must be in [0, 1), got {max_decay}")
+    return min(max_decay, 1 - (1 + updates) ** -power)
+
+
+@torch.no_grad()
+def ema_update(average: nn.Module, module: nn.Module, decay: float) -> None:
+    """``average <- decay * average + (1 - decay) * module``, parameter by parameter; buffers copied.
+
+    ``average`` is a copy of ``module`` (same parameters in the same order).
+    """
+    for avg, new in zip(average.parameters(), module.parameters(), strict=True):
+        avg.lerp_(new.detach(), 1 - decay)
+    for avg, new in zip(average.buffers(), module.buffers(), strict=True):
+        avg.copy_(new)
 
 
 def fit(

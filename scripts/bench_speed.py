@@ -107,7 +107,7 @@ def ode_steps(ckpt: Path, args) -> list[dict]:
     """Latency and accuracy of sfm's sampler against its number of Euler steps."""
     policy, pre, cfg = load(ckpt)
     batches, targets = chunk_targets(args.dataset_root, args.repo_id, cfg, pre, args.accuracy_frames)
-    model = policy.model
+    model = policy.inference_model
     m, length = model.dictionary.num_atoms, model.config.length
     noise = model.config.sigma * torch.randn(
         len(batches), m, length, generator=torch.Generator().manual_seed(0)

@@ -117,7 +117,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
             steps = torch.arange(1, actions.shape[1] + 1, dtype=actions.dtype)[None, :, None]
             add("constant velocity", state[:, -1:] + velocity[:, None] * steps)
     with torch.no_grad():
-        model = policy.model
+        model = policy.inference_model
         x = policy._to_model_frame(actions, observations)
         composed = model.decode(model.infer_placement(x, valid, sample=False), policy._context(observations))
         add(

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from safetensors.torch import load_file
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
@@ -125,6 +126,76 @@ def test_learn_atoms_false_holds_the_seeded_dictionary_while_the_flow_trains():
     assert make_policy().model.dictionary.atoms.requires_grad, "the default learns its atoms"
 
 
+def train_steps(policy: SFMPolicy, steps: int, lr: float = 1e-2) -> None:
+    """``steps`` AdamW steps on one batch, each followed by ``policy.update()`` as in lerobot-train."""
+    batch = train_batch()
+    optimizer = torch.optim.AdamW(policy.get_optim_params(), lr=lr)
+    for _ in range(steps):
+        loss, _ = policy(batch)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        policy.update()
+
+
+def same_weights(a: torch.nn.Module, b: torch.nn.Module) -> bool:
+    return all(torch.equal(x, y) for x, y in zip(a.parameters(), b.parameters(), strict=True))
+
+
+def test_ema_averages_the_trained_weights_samples_with_them_and_round_trips(tmp_path):
+    plain, averaged = make_policy(placement="tiling").train(), make_policy(placement="tiling", ema_decay=0.5)
+    averaged.train()
+    assert plain.model_ema is None and plain.inference_model is plain.model
+    assert averaged.get_optim_params() == [p for p in averaged.model.parameters() if p.requires_grad]
+    for policy in (plain, averaged):
+        torch.manual_seed(0)
+        policy(train_batch())  # seeds the atoms: the average restarts from the seeded model
+    assert same_weights(averaged.model_ema, averaged.model)
+    expected = [p.detach().clone() for p in averaged.model.parameters()]
+    torch.manual_seed(1)
+    train_steps(plain, 3)
+    torch.manual_seed(1)
+    batch, optimizer = train_batch(), torch.optim.AdamW(averaged.get_optim_params(), lr=1e-2)
+    for step in range(3):  # the average by hand: decay 1 - (1 + step) ** -0.75, at most 0.5
+        loss, _ = averaged(batch)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        averaged.update()
+        decay = min(0.5, 1 - (1 + step) ** -0.75)
+        expected = [
+            decay * e + (1 - decay) * p.detach()
+            for e, p in zip(expected, averaged.model.parameters(), strict=True)
+        ]
+    assert int(averaged.ema_updates) == 3
+    for e, a in zip(expected, averaged.model_ema.parameters(), strict=True):
+        torch.testing.assert_close(a, e)
+    # the average is kept beside the training, which it leaves as it was
+    assert same_weights(plain.model, averaged.model)
+
+    obs, noise = observation(train_batch(seed=1)), torch.zeros(4, 8, 8)
+    averaged.eval(), plain.eval()
+    sampled = averaged.predict_action_chunk(obs, noise=noise)
+    averaged.config.use_ema = False
+    torch.testing.assert_close(
+        averaged.predict_action_chunk(obs, noise=noise), plain.predict_action_chunk(obs, noise=noise)
+    )
+    assert not torch.allclose(sampled, plain.predict_action_chunk(obs, noise=noise)), (
+        "sampled with the average"
+    )
+    averaged.config.use_ema = True
+    torch.testing.assert_close(
+        averaged.primitive_library().atoms,
+        averaged.model_ema.dictionary.atoms.detach(),
+        msg="the library is the average's",
+    )
+
+    averaged.save_pretrained(tmp_path / "ckpt")
+    loaded = SFMPolicy.from_pretrained(tmp_path / "ckpt")
+    assert int(loaded.ema_updates) == 3 and loaded.inference_model is loaded.model_ema
+    torch.testing.assert_close(loaded.predict_action_chunk(obs, noise=noise), sampled)
+
+
 @pytest.mark.parametrize(
     "kw, match",
     [
@@ -140,6 +211,7 @@ def test_learn_atoms_false_holds_the_seeded_dictionary_while_the_flow_trains():
         (dict(decode_continuity=1.0), "price the tiling's chain"),
         (dict(decode_continuity=-1.0, placement="tiling"), "must be >= 0"),
         (dict(chunk_candidates=0), "chunk_candidates must be an integer >= 1"),
+        (dict(ema_decay=1.0), "ema_decay must be in"),
     ],
 )
 def test_config_rejects_bad_values(kw, match):
@@ -399,10 +471,12 @@ def train_cmd(dataset: Path, out: Path, steps: int, *extra: str) -> list[str]:
 @pytest.mark.slow
 def test_train_resume_and_eval(pusht_dataset, tmp_path):
     out = tmp_path / "train"
-    log = run(train_cmd(pusht_dataset, out, 4, "--policy.type=sfm", *SMALL_CLI), tmp_path)
+    ema = "--policy.ema_decay=0.9"  # lerobot-train folds every step into the average (policy.update)
+    log = run(train_cmd(pusht_dataset, out, 4, "--policy.type=sfm", *SMALL_CLI, ema), tmp_path)
     assert "psi_sparse" in log.stdout + log.stderr, "energy terms appear in the training log"
     ckpt = out / "checkpoints" / "000002" / "pretrained_model"
     assert (ckpt / "model.safetensors").is_file() and (out / "checkpoints" / "000004").is_dir()
+    assert int(load_file(ckpt / "model.safetensors")["ema_updates"]) == 2
 
     run(
         [
@@ -415,6 +489,8 @@ def test_train_resume_and_eval(pusht_dataset, tmp_path):
     )
     state = json.loads((out / "checkpoints" / "000006" / "training_state" / "training_step.json").read_text())
     assert state["step"] == 6
+    weights = load_file(out / "checkpoints" / "000006" / "pretrained_model" / "model.safetensors")
+    assert int(weights["ema_updates"]) == 6, "the resumed run continues the average"
 
     eval_dir = tmp_path / "eval"
     run(

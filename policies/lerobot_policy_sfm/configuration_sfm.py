@@ -89,6 +89,13 @@ class SFMConfig(PreTrainedConfig):
         learn_atoms: train the atoms and their lengths. False holds the dictionary as it was seeded
             (from data or ``init_library``): the tiling's chains, the flow's targets, then stay put
             through training instead of following atoms that move. Default True.
+        ema_decay: keep an exponential moving average of the model's weights, folded in after every
+            optimizer step (``SFMPolicy.update``, which lerobot-train calls), with the decay rising as
+            ``1 - (1 + updates) ** -0.75`` up to this value (``lerobot_sfm.train.ema_decay_at``); chunks
+            are then sampled, and the library published, with the averaged weights. Saved beside the
+            trained ones, so ``--resume`` continues both. Default 0.0 (none).
+        use_ema: with ``ema_decay > 0``, sample with the averaged weights; False uses the trained ones
+            of the same checkpoint (for comparison). Default True.
         init_library: a primitive library (directory or Hub repo id, as ``PrimitiveLibrary.save`` /
             ``push_to_hub`` write it) whose atoms start the dictionary instead of data seeding; its
             ``(M, C, K)`` must equal ``(num_atoms, action dim, max_atom_len)``. Default None.
@@ -150,6 +157,8 @@ class SFMConfig(PreTrainedConfig):
     detach_target: bool = False
     init_atoms_from_data: bool = True
     learn_atoms: bool = True
+    ema_decay: float = 0.0
+    use_ema: bool = True
     init_library: str | None = None
     dataset_repo_id: str | None = None
 
@@ -204,6 +213,10 @@ class SFMConfig(PreTrainedConfig):
             raise ValueError(
                 "decode_continuity and decode_start price the tiling's chain: set placement='tiling' "
                 f"or leave them at 0 (placement is {self.placement!r})"
+            )
+        if not 0 <= self.ema_decay < 1:
+            raise ValueError(
+                f"ema_decay must be in [0, 1) (0: no moving average; 0.999 is usual), got {self.ema_decay}"
             )
         if (
             isinstance(self.chunk_candidates, bool)

@@ -8,6 +8,7 @@ of the last ``n_obs_steps`` observations. The math lives in ``lerobot_sfm``.
 
 from __future__ import annotations
 
+import copy
 import json
 import os
 import tempfile
@@ -28,6 +29,7 @@ from lerobot_sfm import hub
 from lerobot_sfm.library import PrimitiveLibrary, atomic_write, load_library, upload_folder
 from lerobot_sfm.model import SFMModel, SFMModelConfig, check_finite, medoid
 from lerobot_sfm.placement import Event
+from lerobot_sfm.train import ema_decay_at, ema_update
 from lerobot_sfm.vision import ImageEncoder
 
 from .configuration_sfm import SFMConfig
@@ -99,6 +101,10 @@ class SFMPolicy(PreTrainedPolicy):
             )
         )
         self.model.dictionary.requires_grad_(config.learn_atoms)
+        # the moving average of the weights (ema_decay), a frozen copy beside the trained model
+        self.model_ema = copy.deepcopy(self.model).requires_grad_(False) if config.ema_decay else None
+        if self.model_ema is not None:
+            self.register_buffer("ema_updates", torch.tensor(0))
         # saved with the weights, so that a resumed run does not re-seed its atoms
         seeded = not config.init_atoms_from_data or config.init_library is not None
         self.register_buffer("atoms_initialized", torch.tensor(seeded))
@@ -122,12 +128,30 @@ class SFMPolicy(PreTrainedPolicy):
         as it is then: the same atoms unless the policy was trained in between.)
         """
         if self._last_events is None and self._last_placement is not None:
-            self._last_events = self.model.decompose(self._last_placement)
+            self._last_events = self.inference_model.decompose(self._last_placement)
         return self._last_events
+
+    @property
+    def inference_model(self) -> SFMModel:
+        """The weights chunks are sampled with: the moving average when the policy keeps one (and
+        ``config.use_ema``), else the trained ones."""
+        return self.model_ema if self.model_ema is not None and self.config.use_ema else self.model
 
     # ------------------------------------------------------------------------------ LeRobot API
     def get_optim_params(self):
         return [p for p in self.parameters() if p.requires_grad]  # learn_atoms=False holds the atoms
+
+    def update(self) -> None:
+        """After every optimizer step (lerobot-train calls it): fold the weights into their average."""
+        if self.model_ema is not None:
+            ema_update(self.model_ema, self.model, ema_decay_at(int(self.ema_updates), self.config.ema_decay))
+            self.ema_updates += 1
+
+    def _restart_average(self) -> None:
+        """The atoms were seeded: the average starts again from the seeded model."""
+        if self.model_ema is not None:
+            self.model_ema.load_state_dict(self.model.state_dict())
+            self.ema_updates.zero_()
 
     def reset(self) -> None:
         """Clear the observation and action queues (called at every episode start)."""
@@ -173,6 +197,7 @@ class SFMPolicy(PreTrainedPolicy):
         self.model.dictionary.init_from_segments(raw / self.frame_scale, valid)
         self._sync_atoms_across_processes()
         self.atoms_initialized.fill_(True)
+        self._restart_average()
 
     @torch.no_grad()
     def _sync_atoms_across_processes(self) -> None:
@@ -202,8 +227,9 @@ class SFMPolicy(PreTrainedPolicy):
             }
         cond = self._context(batch)
         n = self.config.chunk_candidates
-        with self.model.dictionary.frozen():  # one set of effective atoms for the flow and the synthesis
-            events = self.model.sample_placement(
+        model = self.inference_model
+        with model.dictionary.frozen():  # one set of effective atoms for the flow and the synthesis
+            events = model.sample_placement(
                 cond,
                 n,
                 noise=noise,
@@ -212,7 +238,7 @@ class SFMPolicy(PreTrainedPolicy):
                 start_weight=self.config.decode_start,
                 continuity=self.config.decode_continuity,
             )
-            x = self.model.decode(events, cond if n == 1 else cond.repeat_interleave(n, dim=0))
+            x = model.decode(events, cond if n == 1 else cond.repeat_interleave(n, dim=0))
         if n > 1:  # the candidates' medoid: the chunk the samples agree on
             rows = torch.arange(cond.shape[0], device=x.device)
             events, x = events.unflatten(0, (-1, n)), x.unflatten(0, (-1, n))
@@ -395,13 +421,14 @@ class SFMPolicy(PreTrainedPolicy):
             raise ValueError(f"--policy.init_library={source!r}: {err}") from err
         self.frame_scale.fill_(library.scale)
         self.atoms_initialized.fill_(True)
+        self._restart_average()
 
     def _library_frame(self) -> str:
         return "displacement" if self.config.action_frame == "displacement" else "position"
 
     def primitive_library(self) -> PrimitiveLibrary:
-        """The learned atoms as a stand-alone ``PrimitiveLibrary`` (scale: normalized action units per
-        model unit)."""
+        """The atoms chunks are composed from (the moving average's, with ``ema_decay``) as a stand-alone
+        ``PrimitiveLibrary`` (scale: normalized action units per model unit)."""
         cfg = self.config
 
         def spec(features):
@@ -417,7 +444,7 @@ class SFMPolicy(PreTrainedPolicy):
             "features": {"input": spec(cfg.input_features), "output": spec(cfg.output_features)},
         }
         return PrimitiveLibrary.from_dictionary(
-            self.model.dictionary, frame=self._library_frame(), scale=float(self.frame_scale), info=info
+            self.inference_model.dictionary, frame=self._library_frame(), scale=float(self.frame_scale), info=info
         )
 
     def push_library_to_hub(self, repo_id: str, private: bool = False, token: str | None = None) -> str:
