@@ -297,6 +297,13 @@ def main(argv: list[str] | None = None) -> dict:
         help="tiling methods: one row per weight of the continuity between neighbouring atoms in the "
         "choice of the sampled chain (SFMModel.sample_placement's continuity), from the same training",
     )
+    parser.add_argument(
+        "--sample-steps",
+        type=int,
+        nargs="+",
+        help="every method: one row per number of Euler steps of the flow at generation, from the same "
+        "training (default: the model's sample_steps, 10)",
+    )
     add_run_args(
         parser,
         outputs="results.json, results.md, generated.png",
@@ -304,6 +311,8 @@ def main(argv: list[str] | None = None) -> dict:
         smoke="3 LASA shapes, tiny models, 3 steps",
     )
     args = parser.parse_args(argv)
+    if args.sample_steps and min(args.sample_steps) < 1:
+        parser.error(f"--sample-steps must be >= 1 each, got {args.sample_steps}")
     torch.set_num_threads(args.threads)
     args.steps = args.steps or (3 if args.smoke else 2000)
     args.draws = args.draws or (2 if args.smoke else 5)
@@ -352,16 +361,17 @@ def main(argv: list[str] | None = None) -> dict:
         train_s = train(model, frame.to_model(x, valid), valid, args, progress)
         models[name] = model.config.to_dict()
         tiling = isinstance(model, SFMModel) and model.config.placement == "tiling"
-        for weight in args.decode_continuity if tiling else [0.0]:
-            row_name = f"{name}, continuity {weight:g}" if weight else name
+        weights = args.decode_continuity if tiling else [0.0]
+        for steps, weight in [(s, w) for s in args.sample_steps or [None] for w in weights]:
+            options = {k: v for k, v in (("steps", steps), ("continuity", weight)) if v}
+            labels = [f"{steps} steps"] * bool(steps) + [f"continuity {weight:g}"] * bool(weight)
+            row_name = ", ".join([name, *labels])
             row = {"method": row_name, "frame": frame.name, "jsd": {}, "jsd_std": {}, "train_s": train_s}
             for f, n in zip(FRACTIONS, counts, strict=True):
                 vals = []
                 for d in range(args.draws):
                     torch.manual_seed(args.seed + 7 + 1000 * d + n)
-                    gen = generate(
-                        model, draw_lengths(n, d), frame, **({"continuity": weight} if weight else {})
-                    )
+                    gen = generate(model, draw_lengths(n, d), frame, **options)
                     vals.append(histogram_jsd(real, gen, args.bins))
                     if f == FRACTIONS[-1] and d == 0:
                         shown[row_name] = gen
@@ -410,6 +420,7 @@ def main(argv: list[str] | None = None) -> dict:
         "lr": args.lr,
         "models": models,
         "decode_continuity": args.decode_continuity,
+        "sample_steps": args.sample_steps,
         "seed": args.seed,
         "threads": args.threads,
     }

@@ -138,7 +138,7 @@ def test_b5_sfm_variants_build_the_options_they_name():
         assert (model.residual is not None) == model.config.residual, method
 
 
-def test_b5_decode_continuity_adds_rows_for_the_tiling_from_the_same_training(tmp_path):
+def test_b5_decode_continuity_and_sample_steps_add_rows_from_the_same_training(tmp_path):
     b5 = script("bench_unconditional")
     argv = ["--out", str(tmp_path), "--smoke", "--methods", "sfm-tiling", "dense", "--frames", "goal"]
     rows = {r["method"]: r for r in b5.main([*argv, "--decode-continuity", "0", "4"])["results"]}
@@ -147,6 +147,13 @@ def test_b5_decode_continuity_adds_rows_for_the_tiling_from_the_same_training(tm
     assert smooth["jsd"] != plain["jsd"], "the continuity changes the generated chains"
     assert not any(name.startswith("dense") and "continuity" in name for name in rows), "tiling only"
     assert {"dense (goal)", "sfm-tiling (goal), reconstructions"} <= set(rows)
+
+    stepped = {r["method"]: r for r in b5.main([*argv, "--sample-steps", "2", "10"])["results"]}
+    for name in ("sfm-tiling (goal)", "dense (goal)"):  # 2 is the smoke models' own sample_steps
+        assert stepped[f"{name}, 2 steps"]["jsd"] == rows[name]["jsd"], name
+        assert stepped[f"{name}, 10 steps"]["train_s"] == stepped[f"{name}, 2 steps"]["train_s"]
+    # the smoke's barely trained tiling lands on the same chains either way; the coordinates move
+    assert stepped["dense (goal), 10 steps"]["jsd"] != rows["dense (goal)"]["jsd"]
 
 
 @pytest.mark.parametrize("name", ["displacement", "absolute", "goal"])
