@@ -107,6 +107,8 @@ class SFMLoss(LossModule):
     Reads observations ``(N, n_obs_steps, D)``, ``("vla_action", "chunk")`` ``(N, H, A)`` and
     ``action_is_pad`` ``(N, H)`` in raw units (``lerobot_sfm.rl.training_windows`` builds them from a
     replay buffer); writes ``loss_sfm`` and the loss parts (``psi_*``, ``flow``, ``events``) as scalars.
+    A policy with ``ema_decay`` needs ``policy.update()`` after every optimizer step, as lerobot-train
+    calls it: the moving average it samples with follows the training only through that call.
     """
 
     @dataclass
