@@ -17,7 +17,11 @@ before the policy replans), over the whole chunk, and at step 0, of:
   (comma-separated ``field=value`` of ``sample_temperature``, ``decode_continuity``,
   ``decode_start``, ``chunk_candidates``). Each chunk is an episode's first (no earlier plan);
 - the same sampling (the checkpoint's settings) from another frame's observation, and from none
-  (the flow's null context): how much the chunks owe to what the policy observes.
+  (the flow's null context): how much the chunks owe to what the policy observes;
+- the demonstrated chunk of the nearest observation in another episode (among ``--neighbours``
+  frames drawn at random; nearest in the policy's normalized observations, flattened; re-anchored
+  at the current state when actions are relative to it): how far the observation alone settles the
+  chunk, with no model at all.
 
 Frames of the training set measure fit, not closed-loop success: the policy is not rolled out, so
 states its own actions lead to are not seen (``lerobot-eval`` is the closed-loop measure).
@@ -75,6 +79,9 @@ def main(argv: list[str] | None = None) -> list[dict]:
     parser.add_argument("--frames", type=int, default=256)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--set", dest="settings", type=parse_settings, action="append", default=[])
+    parser.add_argument(
+        "--neighbours", type=int, default=4096, help="frames searched for the nearest observation (0: skip)"
+    )
     args = parser.parse_args(argv)
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
@@ -92,13 +99,20 @@ def main(argv: list[str] | None = None) -> list[dict]:
         parser.error("the checkpoint records no dataset: pass --repo-id (and --root for a local one)")
     meta = LeRobotDatasetMetadata(repo_id, root=args.root)
     dataset = LeRobotDataset(repo_id, root=args.root, delta_timestamps=resolve_delta_timestamps(cfg, meta))
-    if args.frames > len(dataset):
-        parser.error(f"--frames {args.frames} is more than the dataset's {len(dataset)} frames")
-    picks = np.random.default_rng(args.seed).choice(len(dataset), args.frames, replace=False)
-    items = [dataset[int(i)] for i in picks]
+    for flag in ("frames", "neighbours"):
+        if getattr(args, flag) > len(dataset):
+            parser.error(f"--{flag} {getattr(args, flag)} is more than the dataset's {len(dataset)} frames")
+    rng = np.random.default_rng(args.seed)
     keys = [*policy.state_keys, *policy.image_keys, ACTION]
-    batch = pre({k: torch.stack([item[k] for item in items]) for k in keys})
-    valid = ~torch.stack([item[f"{ACTION}_is_pad"] for item in items])
+
+    def load(count: int) -> tuple[dict, torch.Tensor, torch.Tensor]:
+        """``count`` random frames: normalized observations and actions, validity, episode ids."""
+        items = [dataset[int(i)] for i in rng.choice(len(dataset), count, replace=False)]
+        batch = pre({k: torch.stack([item[k] for item in items]) for k in keys})
+        valid = ~torch.stack([item[f"{ACTION}_is_pad"] for item in items])
+        return batch, valid, torch.stack([torch.as_tensor(item["episode_index"]) for item in items])
+
+    batch, valid, episodes = load(args.frames)
     actions = batch[ACTION]
     observations = {k: v for k, v in batch.items() if k != ACTION}
     n = cfg.n_action_steps
@@ -145,6 +159,17 @@ def main(argv: list[str] | None = None) -> list[dict]:
                 )
                 chunk = policy._from_model_frame(model.decode(events, row_context), observations)
             add(f"sampled chunk, {name}", chunk)
+
+        if args.neighbours:
+            pool, _, pool_episodes = load(args.neighbours)
+            context, pool_context = policy._context(observations), policy._context(pool)
+            distance = torch.cdist(context, pool_context)
+            distance[episodes[:, None] == pool_episodes[None]] = float("inf")  # not the same demonstration
+            nearest = distance.argmin(1)
+            chunk = pool[ACTION][nearest]
+            if cfg.relative_actions:  # the neighbour's motion from its own state, begun at this one
+                chunk = chunk - pool[OBS_STATE][nearest, -1:] + observations[OBS_STATE][:, -1:]
+            add("the demonstrated chunk of the nearest observation in another episode", chunk)
 
     print(f"{args.frames} frames of {repo_id} (seed {args.seed}); squared error per step, normalized units")
     print()

@@ -151,7 +151,9 @@ def test_chunk_errors_measure_the_policys_chunks_against_the_demonstrations(sfm_
 
     chunk_errors = script("chunk_errors")
     argv = ["--policy-path", str(sfm_checkpoint), "--root", str(pusht_dataset), "--repo-id", REPO_ID]
-    rows = chunk_errors.main([*argv, "--frames", "32", "--set", "sample_temperature=0,chunk_candidates=2"])
+    rows = chunk_errors.main(
+        [*argv, "--frames", "32", "--neighbours", "64", "--set", "sample_temperature=0,chunk_candidates=2"]
+    )
     assert [r["chunk"] for r in rows] == [
         "hold the current state",
         "constant velocity",
@@ -160,6 +162,7 @@ def test_chunk_errors_measure_the_policys_chunks_against_the_demonstrations(sfm_
         "sampled chunk (sample_temperature=0.0, chunk_candidates=2)",
         "sampled chunk, another frame's observation as context",
         "sampled chunk, no observation: the null context, guidance 0",
+        "the demonstrated chunk of the nearest observation in another episode",
     ]
     assert all(np.isfinite(v) and v >= 0 for r in rows for k, v in r.items() if k != "chunk")
     # holding the state at step 0, by hand: the first action against the last observed state, both
@@ -174,5 +177,31 @@ def test_chunk_errors_measure_the_policys_chunks_against_the_demonstrations(sfm_
     ]
     expected = float(torch.stack(gaps).pow(2).sum(-1).mean())
     assert rows[0]["step 0"] == pytest.approx(expected, rel=1e-4)
+
+    # the nearest observation's chunk at step 0, by hand: the 64 frames drawn after the 32, the
+    # context of two normalized steps of state and keypoints, never a frame of the same episode
+    rng = np.random.default_rng(0)
+    picks, pool = rng.choice(len(ds), 32, replace=False), rng.choice(len(ds), 64, replace=False)
+    keys = ("observation.state", "observation.environment_state")
+    stepped = LeRobotDataset(REPO_ID, root=pusht_dataset, delta_timestamps={k: [-0.1, 0.0] for k in keys})
+
+    def normalized(key, value):
+        low, high = (torch.as_tensor(ds.meta.stats[key][k]) for k in ("min", "max"))
+        return (value - low) / (high - low) * 2 - 1
+
+    def frame(i):
+        item = stepped[int(i)]
+        context = torch.cat([normalized(k, item[k]).flatten() for k in keys])
+        lag = normalized("action", item["action"]) - normalized(
+            "observation.state", item["observation.state"][-1]
+        )
+        return context, lag, int(item["episode_index"])
+
+    candidates = [frame(j) for j in pool]
+    gaps = []
+    for context, lag, episode in map(frame, picks):
+        others = [(float((context - c).norm()), other_lag) for c, other_lag, e in candidates if e != episode]
+        gaps.append(float((min(others, key=lambda d: d[0])[1] - lag).pow(2).sum()))
+    assert rows[-1]["step 0"] == pytest.approx(sum(gaps) / len(gaps), rel=1e-4)
     with pytest.raises(SystemExit):
         chunk_errors.main([*argv, "--set", "guidance=2"])  # not an inference field of the policy
