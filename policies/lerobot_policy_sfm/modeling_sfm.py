@@ -444,7 +444,10 @@ class SFMPolicy(PreTrainedPolicy):
             "features": {"input": spec(cfg.input_features), "output": spec(cfg.output_features)},
         }
         return PrimitiveLibrary.from_dictionary(
-            self.inference_model.dictionary, frame=self._library_frame(), scale=float(self.frame_scale), info=info
+            self.inference_model.dictionary,
+            frame=self._library_frame(),
+            scale=float(self.frame_scale),
+            info=info,
         )
 
     def push_library_to_hub(self, repo_id: str, private: bool = False, token: str | None = None) -> str:
