@@ -126,16 +126,20 @@ def test_learn_atoms_false_holds_the_seeded_dictionary_while_the_flow_trains():
     assert make_policy().model.dictionary.atoms.requires_grad, "the default learns its atoms"
 
 
-def train_steps(policy: SFMPolicy, steps: int, lr: float = 1e-2) -> None:
-    """``steps`` AdamW steps on one batch, each followed by ``policy.update()`` as in lerobot-train."""
+def train_steps(policy: SFMPolicy, steps: int, lr: float = 1e-2) -> list[list[torch.Tensor]]:
+    """``steps`` AdamW steps on one batch, each followed by ``policy.update()`` as in lerobot-train;
+    the trained model's parameters after each step."""
     batch = train_batch()
     optimizer = torch.optim.AdamW(policy.get_optim_params(), lr=lr)
+    trained = []
     for _ in range(steps):
         loss, _ = policy(batch)
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
         policy.update()
+        trained.append([p.detach().clone() for p in policy.model.parameters()])
+    return trained
 
 
 def same_weights(a: torch.nn.Module, b: torch.nn.Module) -> bool:
@@ -146,7 +150,8 @@ def test_ema_averages_the_trained_weights_samples_with_them_and_round_trips(tmp_
     plain, averaged = make_policy(placement="tiling").train(), make_policy(placement="tiling", ema_decay=0.5)
     averaged.train()
     assert plain.model_ema is None and plain.inference_model is plain.model
-    assert averaged.get_optim_params() == [p for p in averaged.model.parameters() if p.requires_grad]
+    trainable = {id(p) for p in averaged.model.parameters() if p.requires_grad}
+    assert {id(p) for p in averaged.get_optim_params()} == trainable, "the average is not optimized"
     for policy in (plain, averaged):
         torch.manual_seed(0)
         policy(train_batch())  # seeds the atoms: the average restarts from the seeded model
@@ -155,18 +160,9 @@ def test_ema_averages_the_trained_weights_samples_with_them_and_round_trips(tmp_
     torch.manual_seed(1)
     train_steps(plain, 3)
     torch.manual_seed(1)
-    batch, optimizer = train_batch(), torch.optim.AdamW(averaged.get_optim_params(), lr=1e-2)
-    for step in range(3):  # the average by hand: decay 1 - (1 + step) ** -0.75, at most 0.5
-        loss, _ = averaged(batch)
-        optimizer.zero_grad()
-        loss.backward()
-        optimizer.step()
-        averaged.update()
-        decay = min(0.5, 1 - (1 + step) ** -0.75)
-        expected = [
-            decay * e + (1 - decay) * p.detach()
-            for e, p in zip(expected, averaged.model.parameters(), strict=True)
-        ]
+    for step, weights in enumerate(train_steps(averaged, 3)):  # the average by hand: decay
+        decay = min(0.5, 1 - (1 + step) ** -0.75)  # 1 - (1 + step) ** -0.75, at most 0.5
+        expected = [decay * e + (1 - decay) * w for e, w in zip(expected, weights, strict=True)]
     assert int(averaged.ema_updates) == 3
     for e, a in zip(expected, averaged.model_ema.parameters(), strict=True):
         torch.testing.assert_close(a, e)
