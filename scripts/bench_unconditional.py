@@ -94,6 +94,8 @@ SMOKE_MODEL = {
     "sample_steps": 2,
 }
 SMOKE_SHAPES = ("CShape", "Sine", "Worm")
+# how a generation option names its row: "<method> (<frame>), 40 steps, continuity 4"
+OPTION_LABELS = {"steps": "{} steps", "continuity": "continuity {:g}"}
 
 
 # ------------------------------------------------------------------------------ data
@@ -364,8 +366,7 @@ def main(argv: list[str] | None = None) -> dict:
         weights = args.decode_continuity if tiling else [0.0]
         for steps, weight in [(s, w) for s in args.sample_steps or [None] for w in weights]:
             options = {k: v for k, v in (("steps", steps), ("continuity", weight)) if v}
-            labels = [f"{steps} steps"] * bool(steps) + [f"continuity {weight:g}"] * bool(weight)
-            row_name = ", ".join([name, *labels])
+            row_name = ", ".join([name, *(OPTION_LABELS[k].format(v) for k, v in options.items())])
             row = {"method": row_name, "frame": frame.name, "jsd": {}, "jsd_std": {}, "train_s": train_s}
             for f, n in zip(FRACTIONS, counts, strict=True):
                 vals = []
