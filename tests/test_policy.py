@@ -16,6 +16,7 @@ from lerobot.configs.types import FeatureType, PolicyFeature  # noqa: E402
 from lerobot_policy_sfm import SFMConfig, SFMPolicy, make_sfm_pre_post_processors  # noqa: E402
 from test_pusht_data import REPO_ID, hf_env  # noqa: E402
 
+from lerobot_sfm.ensemble import TemporalEnsemble  # noqa: E402
 from lerobot_sfm.model import medoid  # noqa: E402
 from lerobot_sfm.placement import Event, event_ends  # noqa: E402
 
@@ -42,7 +43,7 @@ def features(state=True, env=True, image=False, action=True):
 def make_policy(**kw) -> SFMPolicy:
     torch.manual_seed(0)
     feats = features(**{k: kw.pop(k) for k in ("state", "env", "image", "action") if k in kw})
-    return SFMPolicy(SFMConfig(device="cpu", **SMALL, **feats, **kw))
+    return SFMPolicy(SFMConfig(device="cpu", **(SMALL | kw), **feats))  # kw overrides SMALL
 
 
 def train_batch(b=4, n_obs=2, chunk=8, image=False, seed=0):
@@ -208,6 +209,7 @@ def test_ema_averages_the_trained_weights_samples_with_them_and_round_trips(tmp_
         (dict(decode_continuity=-1.0, placement="tiling"), "must be >= 0"),
         (dict(chunk_candidates=0), "chunk_candidates must be an integer >= 1"),
         (dict(ema_decay=1.0), "ema_decay must be in"),
+        (dict(temporal_ensemble_coeff=0.01), "set n_action_steps=1"),
     ],
 )
 def test_config_rejects_bad_values(kw, match):
@@ -282,6 +284,43 @@ def test_predict_chunk_and_select_action_queue():
     actions = [policy.select_action(observation(batch)) for _ in range(6)]
     assert all(a.shape == (4, 2) for a in actions)
     assert len(calls) == 2, "a new chunk every n_action_steps (4) calls"
+
+
+@pytest.mark.parametrize("coeff", [0.01, 0.5, 0.0, -0.3])
+def test_temporal_ensemble_is_the_weighted_mean_of_every_chunk_covering_the_step(coeff):
+    """Offline, by ACT's definition: step t's action is sum_i w_i c_{s_i}[t - s_i] / sum_i w_i over the
+    chunks s_0 < s_1 < ... predicted at steps that still cover t, w_i = exp(-coeff * i)."""
+    from lerobot.policies.act.modeling_act import ACTTemporalEnsembler
+
+    g = torch.Generator().manual_seed(0)
+    steps, b, horizon, a = 12, 3, 5, 2
+    chunks = torch.randn(steps, b, horizon, a, generator=g)
+    ours, act = TemporalEnsemble(coeff), ACTTemporalEnsembler(coeff, horizon)
+    for t in range(steps):
+        covering = list(range(max(0, t - horizon + 1), t + 1))
+        w = torch.exp(-coeff * torch.arange(len(covering), dtype=torch.float32))
+        expected = sum(wi * chunks[s, :, t - s] for wi, s in zip(w, covering, strict=True)) / w.sum()
+        got = ours.update(chunks[t])
+        torch.testing.assert_close(got, expected)
+        torch.testing.assert_close(got, act.update(chunks[t]))  # LeRobot's own ensembler agrees
+    ours.reset()
+    torch.testing.assert_close(ours.update(chunks[5]), chunks[5, :, 0]), "reset: the new chunk alone"
+
+
+def test_temporal_ensemble_predicts_every_step_and_averages_the_chunks():
+    policy = make_policy(n_action_steps=1, temporal_ensemble_coeff=0.01).eval()
+    obs = observation(train_batch(seed=4))
+    noises = [torch.randn(4, 8, 8, generator=torch.Generator().manual_seed(i)) for i in range(3)]
+    chunks = [policy.predict_action_chunk(obs, noise=n) for n in noises]
+    policy.reset()
+    actions = [policy.select_action(obs, noise=n) for n in noises]
+    torch.testing.assert_close(actions[0], chunks[0][:, 0])
+    w = torch.exp(-0.01 * torch.arange(3.0))
+    expected = (w[0] * chunks[0][:, 2] + w[1] * chunks[1][:, 1] + w[2] * chunks[2][:, 0]) / w.sum()
+    torch.testing.assert_close(actions[2], expected)
+    assert not torch.allclose(actions[2], chunks[2][:, 0]), "the older chunks count"
+    policy.reset()
+    torch.testing.assert_close(policy.select_action(obs, noise=noises[2]), chunks[2][:, 0])
 
 
 @pytest.mark.parametrize("frame", ["relative", "displacement"])

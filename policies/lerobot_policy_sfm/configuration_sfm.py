@@ -70,6 +70,10 @@ class SFMConfig(PreTrainedConfig):
             medoid, ``lerobot_sfm.model.medoid``) is used, so the policy follows the mode its samples
             agree on and its chunk is still one composition of atoms. Costs that many flow samples
             (batched). Default 1 (the single sample).
+        temporal_ensemble_coeff: when set, a chunk is predicted at every step and the action is the
+            weighted mean of every chunk's prediction for that step, ``w_i = exp(-coeff * i)`` with
+            ``i = 0`` the oldest (``lerobot_sfm.ensemble``; as ACT's option of the same name, whose
+            paper uses 0.01); needs ``n_action_steps=1``. Default None (chunks run as predicted).
         time_tokens: give the flow's velocity network one token per chunk step beside its atom
             tokens (``SFMModelConfig.time_tokens``). Default False.
         context_token: the observation context also enters the flow's network as a token the atom
@@ -150,6 +154,7 @@ class SFMConfig(PreTrainedConfig):
     decode_continuity: float = 0.0
     decode_start: float = 0.0
     chunk_candidates: int = 1
+    temporal_ensemble_coeff: float | None = None
     time_tokens: bool = False
     context_token: bool = False
     flow_output: str = "velocity"
@@ -194,6 +199,11 @@ class SFMConfig(PreTrainedConfig):
         if not 1 <= self.n_action_steps <= self.chunk_size:
             raise ValueError(
                 f"n_action_steps ({self.n_action_steps}) must be in 1..chunk_size ({self.chunk_size})"
+            )
+        if self.temporal_ensemble_coeff is not None and self.n_action_steps != 1:
+            raise ValueError(
+                "temporal_ensemble_coeff averages a chunk predicted at every step: set n_action_steps=1 "
+                f"(got {self.n_action_steps}), or leave temporal_ensemble_coeff unset to run chunks as predicted"
             )
         if not 1 <= self.max_atom_len <= self.chunk_size:
             raise ValueError(

@@ -26,6 +26,7 @@ from safetensors import SafetensorError
 from torch import Tensor
 
 from lerobot_sfm import hub
+from lerobot_sfm.ensemble import TemporalEnsemble
 from lerobot_sfm.library import PrimitiveLibrary, atomic_write, load_library, upload_folder
 from lerobot_sfm.model import SFMModel, SFMModelConfig, check_finite, medoid
 from lerobot_sfm.placement import Event
@@ -117,6 +118,8 @@ class SFMPolicy(PreTrainedPolicy):
         self._last_placement: Tensor | None = None
         self._last_events: list[list[Event]] | None = None
         self._planned_next: Tensor | None = None  # (B, A): where the last chunk's plan has got to
+        coeff = config.temporal_ensemble_coeff
+        self.ensemble = None if coeff is None else TemporalEnsemble(coeff)
         self.reset()
 
     @property
@@ -160,6 +163,8 @@ class SFMPolicy(PreTrainedPolicy):
         }
         self._queues[ACTION] = deque(maxlen=self.config.n_action_steps)
         self._planned_next = None
+        if self.ensemble is not None:
+            self.ensemble.reset()
 
     def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict[str, float]]:
         """The joint SFM loss of a normalized training batch: scalar (``"mean"``) or ``(B,)`` (``"none"``)."""
@@ -250,18 +255,22 @@ class SFMPolicy(PreTrainedPolicy):
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
-        """``(B, A)``: the next action, predicting a new chunk every ``n_action_steps`` calls."""
+        """``(B, A)``: the next action, predicting a new chunk every ``n_action_steps`` calls (every
+        call with ``temporal_ensemble_coeff``, whose ensemble of chunks gives the action)."""
         batch = {k: v for k, v in batch.items() if k != ACTION}
         for key in self._queues:
             if key != ACTION and key in batch:
                 check_finite(f"observation '{key}'", batch[key])
         self._queues = populate_queues(self._queues, batch)
-        if not self._queues[ACTION]:
-            chunk = self.predict_action_chunk(batch, noise=noise)
-            n = self.config.n_action_steps
-            self._queues[ACTION].extend(chunk[:, :n].transpose(0, 1))
-            # the plan's next action (its last when the whole chunk runs): where the next chunk starts
-            self._planned_next = chunk[:, min(n, chunk.shape[1] - 1)]
+        if self.ensemble is None and self._queues[ACTION]:
+            return self._queues[ACTION].popleft()
+        chunk = self.predict_action_chunk(batch, noise=noise)
+        n = self.config.n_action_steps
+        # the plan's next action (its last when the whole chunk runs): where the next chunk starts
+        self._planned_next = chunk[:, min(n, chunk.shape[1] - 1)]
+        if self.ensemble is not None:
+            return self.ensemble.update(chunk)
+        self._queues[ACTION].extend(chunk[:, :n].transpose(0, 1))
         return self._queues[ACTION].popleft()
 
     # ------------------------------------------------------------------------------ adapters
