@@ -210,6 +210,7 @@ def test_ema_averages_the_trained_weights_samples_with_them_and_round_trips(tmp_
         (dict(chunk_candidates=0), "chunk_candidates must be an integer >= 1"),
         (dict(ema_decay=1.0), "ema_decay must be in"),
         (dict(temporal_ensemble_coeff=0.01), "set n_action_steps=1"),
+        (dict(observation_noise=-0.1), "observation_noise must be >= 0"),
     ],
 )
 def test_config_rejects_bad_values(kw, match):
@@ -268,6 +269,25 @@ def test_forward_reports_loss_and_energy_terms():
     assert drawn.model.config.flow_draws == 3, "--policy.flow_draws reaches the model"
     per_sample, _ = drawn.forward(train_batch(), reduction="none")
     assert per_sample.shape == (4,), "several draws still give one loss per chunk"
+
+
+def test_observation_noise_perturbs_the_flows_context_in_training_only():
+    policy = make_policy(observation_noise=0.5)
+    batch, seen = train_batch(), []
+    original = policy.model.loss
+    policy.model.loss = lambda x, valid, cond: seen.append((x, cond)) or original(x, valid, cond)
+    policy.train()
+    policy.forward(batch)
+    policy.forward(batch)
+    policy.eval()
+    policy.forward(batch)
+    clean = policy._context(batch)
+    (x1, noisy1), (x2, noisy2), (x3, cond3) = seen
+    torch.testing.assert_close(cond3, clean), "no noise outside training"
+    assert not torch.equal(noisy1, noisy2), "fresh noise every batch"
+    assert 0.4 < float((noisy1 - clean).std()) < 0.6, "of the configured std"
+    torch.testing.assert_close(x1, x3), "the actions stay relative to the true state"
+    torch.testing.assert_close(x2, x3)
 
 
 def test_predict_chunk_and_select_action_queue():

@@ -52,6 +52,10 @@ class SFMConfig(PreTrainedConfig):
         energy_tau: smoothness scale of the integrity term, in normalized action units. Default 0.1.
         beta: weight of the flow endpoint's energy in the joint loss. Default 0.1.
         p_uncond: probability of dropping the context in training (classifier-free guidance). Default 0.1.
+        observation_noise: std of Gaussian noise added in training to the normalized state and
+            environment-state observations the flow is conditioned on (not to the state the actions
+            are relative to, nor at inference): robustness to the states a closed loop drifts into.
+            Default 0.0 (none).
         guidance: guidance scale at sampling, 1 = none. Default 1.0.
         sample_steps: ODE steps at sampling. Default 10.
         sampler: ``"euler"`` or ``"heun"``. Default ``"euler"``.
@@ -146,6 +150,7 @@ class SFMConfig(PreTrainedConfig):
 
     beta: float = 0.1
     p_uncond: float = 0.1
+    observation_noise: float = 0.0
     guidance: float = 1.0
     sample_steps: int = 10
     sampler: str = "euler"
@@ -214,6 +219,8 @@ class SFMConfig(PreTrainedConfig):
             raise ValueError(
                 f"sample_temperature must be >= 0 (0: deterministic chunks), got {self.sample_temperature}"
             )
+        if self.observation_noise < 0:
+            raise ValueError(f"observation_noise must be >= 0 (0: none), got {self.observation_noise}")
         if self.decode_continuity < 0 or self.decode_start < 0:
             raise ValueError(
                 f"decode_continuity and decode_start must be >= 0 (0: not priced), got "

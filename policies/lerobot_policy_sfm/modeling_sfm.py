@@ -187,7 +187,8 @@ class SFMPolicy(PreTrainedPolicy):
         if self.training and not bool(self.atoms_initialized):
             self._calibrate(actions, batch, valid)
         x = self._to_model_frame(actions, batch)
-        loss, parts = self.model.loss(x, valid, self._context(batch))
+        noise = self.config.observation_noise if self.training else 0.0
+        loss, parts = self.model.loss(x, valid, self._context(batch, noise))
         info = {k: float(v.detach().float().mean()) for k, v in parts.items()}
         return (loss.mean() if reduction == "mean" else loss), info
 
@@ -300,9 +301,12 @@ class SFMPolicy(PreTrainedPolicy):
         check_finite(f"observation '{key}'", value)
         return value
 
-    def _context(self, batch: dict[str, Tensor]) -> Tensor:
-        """``(B, cond_dim)``: the last ``n_obs_steps`` observations, flattened."""
+    def _context(self, batch: dict[str, Tensor], noise_std: float = 0.0) -> Tensor:
+        """``(B, cond_dim)``: the last ``n_obs_steps`` observations, flattened; ``noise_std`` adds
+        Gaussian noise of that std to the state features (``observation_noise`` in training)."""
         parts = [self._steps(batch, k, 1).flatten(1) for k in self.state_keys]
+        if noise_std:
+            parts = [p + noise_std * torch.randn_like(p) for p in parts]
         for key in self.image_keys:
             images = self._steps(batch, key, 3)
             b, n = images.shape[:2]
