@@ -16,7 +16,6 @@ from lerobot.configs.types import FeatureType, PolicyFeature  # noqa: E402
 from lerobot_policy_sfm import SFMConfig, SFMPolicy, make_sfm_pre_post_processors  # noqa: E402
 from test_pusht_data import REPO_ID, hf_env  # noqa: E402
 
-from lerobot_sfm.ensemble import TemporalEnsemble  # noqa: E402
 from lerobot_sfm.model import medoid  # noqa: E402
 from lerobot_sfm.placement import Event, event_ends  # noqa: E402
 
@@ -283,10 +282,10 @@ def test_observation_noise_perturbs_the_flows_context_in_training_only():
     policy.forward(batch)
     clean = policy._context(batch)
     (x1, noisy1), (x2, noisy2), (x3, cond3) = seen
-    torch.testing.assert_close(cond3, clean), "no noise outside training"
+    torch.testing.assert_close(cond3, clean)  # no noise outside training
     assert not torch.equal(noisy1, noisy2), "fresh noise every batch"
     assert 0.4 < float((noisy1 - clean).std()) < 0.6, "of the configured std"
-    torch.testing.assert_close(x1, x3), "the actions stay relative to the true state"
+    torch.testing.assert_close(x1, x3)  # the actions stay relative to the true state
     torch.testing.assert_close(x2, x3)
 
 
@@ -307,39 +306,23 @@ def test_predict_chunk_and_select_action_queue():
 
 
 @pytest.mark.parametrize("coeff", [0.01, 0.5, 0.0, -0.3])
-def test_temporal_ensemble_is_the_weighted_mean_of_every_chunk_covering_the_step(coeff):
+def test_temporal_ensemble_predicts_every_step_and_averages_the_chunks(coeff):
     """Offline, by ACT's definition: step t's action is sum_i w_i c_{s_i}[t - s_i] / sum_i w_i over the
     chunks s_0 < s_1 < ... predicted at steps that still cover t, w_i = exp(-coeff * i)."""
-    from lerobot.policies.act.modeling_act import ACTTemporalEnsembler
-
-    g = torch.Generator().manual_seed(0)
-    steps, b, horizon, a = 12, 3, 5, 2
-    chunks = torch.randn(steps, b, horizon, a, generator=g)
-    ours, act = TemporalEnsemble(coeff), ACTTemporalEnsembler(coeff, horizon)
+    policy = make_policy(n_action_steps=1, temporal_ensemble_coeff=coeff).eval()
+    obs, steps, horizon = observation(train_batch(seed=4)), 11, 8  # past the 8-step chunk's cover
+    noises = [torch.randn(4, 8, horizon, generator=torch.Generator().manual_seed(i)) for i in range(steps)]
+    chunks = [policy.predict_action_chunk(obs, noise=n) for n in noises]
+    policy.reset()
     for t in range(steps):
         covering = list(range(max(0, t - horizon + 1), t + 1))
         w = torch.exp(-coeff * torch.arange(len(covering), dtype=torch.float32))
-        expected = sum(wi * chunks[s, :, t - s] for wi, s in zip(w, covering, strict=True)) / w.sum()
-        got = ours.update(chunks[t])
-        torch.testing.assert_close(got, expected)
-        torch.testing.assert_close(got, act.update(chunks[t]))  # LeRobot's own ensembler agrees
-    ours.reset()
-    torch.testing.assert_close(ours.update(chunks[5]), chunks[5, :, 0]), "reset: the new chunk alone"
-
-
-def test_temporal_ensemble_predicts_every_step_and_averages_the_chunks():
-    policy = make_policy(n_action_steps=1, temporal_ensemble_coeff=0.01).eval()
-    obs = observation(train_batch(seed=4))
-    noises = [torch.randn(4, 8, 8, generator=torch.Generator().manual_seed(i)) for i in range(3)]
-    chunks = [policy.predict_action_chunk(obs, noise=n) for n in noises]
-    policy.reset()
-    actions = [policy.select_action(obs, noise=n) for n in noises]
-    torch.testing.assert_close(actions[0], chunks[0][:, 0])
-    w = torch.exp(-0.01 * torch.arange(3.0))
-    expected = (w[0] * chunks[0][:, 2] + w[1] * chunks[1][:, 1] + w[2] * chunks[2][:, 0]) / w.sum()
-    torch.testing.assert_close(actions[2], expected)
-    assert not torch.allclose(actions[2], chunks[2][:, 0]), "the older chunks count"
-    policy.reset()
+        expected = sum(wi * chunks[s][:, t - s] for wi, s in zip(w, covering, strict=True)) / w.sum()
+        action = policy.select_action(obs, noise=noises[t])
+        torch.testing.assert_close(action, expected)
+        if t > 0:
+            assert not torch.allclose(action, chunks[t][:, 0]), "the older chunks count"
+    policy.reset()  # a new episode: the new chunk alone
     torch.testing.assert_close(policy.select_action(obs, noise=noises[2]), chunks[2][:, 0])
 
 

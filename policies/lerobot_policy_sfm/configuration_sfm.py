@@ -76,7 +76,7 @@ class SFMConfig(PreTrainedConfig):
             (batched). Default 1 (the single sample).
         temporal_ensemble_coeff: when set, a chunk is predicted at every step and the action is the
             weighted mean of every chunk's prediction for that step, ``w_i = exp(-coeff * i)`` with
-            ``i = 0`` the oldest (``lerobot_sfm.ensemble``; as ACT's option of the same name, whose
+            ``i = 0`` the oldest (LeRobot's ``ACTTemporalEnsembler``, ACT's option of the same name, whose
             paper uses 0.01); needs ``n_action_steps=1``. Default None (chunks run as predicted).
         time_tokens: give the flow's velocity network one token per chunk step beside its atom
             tokens (``SFMModelConfig.time_tokens``). Default False.

@@ -19,6 +19,7 @@ from pathlib import Path
 
 import torch
 from draccus.utils import DecodingError
+from lerobot.policies.act.modeling_act import ACTTemporalEnsembler
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.policies.utils import populate_queues
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
@@ -26,7 +27,6 @@ from safetensors import SafetensorError
 from torch import Tensor
 
 from lerobot_sfm import hub
-from lerobot_sfm.ensemble import TemporalEnsemble
 from lerobot_sfm.library import PrimitiveLibrary, atomic_write, load_library, upload_folder
 from lerobot_sfm.model import SFMModel, SFMModelConfig, check_finite, medoid
 from lerobot_sfm.placement import Event
@@ -118,8 +118,8 @@ class SFMPolicy(PreTrainedPolicy):
         self._last_placement: Tensor | None = None
         self._last_events: list[list[Event]] | None = None
         self._planned_next: Tensor | None = None  # (B, A): where the last chunk's plan has got to
-        coeff = config.temporal_ensemble_coeff
-        self.ensemble = None if coeff is None else TemporalEnsemble(coeff)
+        coeff = config.temporal_ensemble_coeff  # LeRobot's own ACT ensembler: the same option, the same math
+        self.ensemble = None if coeff is None else ACTTemporalEnsembler(coeff, config.chunk_size)
         self.reset()
 
     @property
