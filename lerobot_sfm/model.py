@@ -15,6 +15,7 @@ every step of the output is a step of an atom.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 
 import torch
@@ -287,6 +288,7 @@ def sample_flow(
     known: Tensor | None = None,
     known_mask: Tensor | None = None,
     temperature: float = 1.0,
+    snap: Callable[[Tensor, Tensor], Tensor] | None = None,
 ) -> tuple[Tensor, Tensor]:
     """Integrate a model's flow from ``Z_0`` to ``Z_1`` ``(B * num_samples, rows, L)``; also the mask
     ``(B * num_samples, 1, L)`` of the steps before ``valid_len``.
@@ -300,6 +302,11 @@ def sample_flow(
     (default ``L``). ``known`` ``(B, rows, L)`` with ``known_mask`` ``(B, 1, L)`` fixes those steps
     by replacement along the path (inpainting): after the last step they equal ``known`` exactly.
     Guidance (default ``config.guidance``) applies only with a context.
+
+    ``snap(endpoint, inside)`` maps the flow's clean endpoint at each step to a point of the data's
+    support (the tiling's nearest legal chain); every Euler step then heads for that point instead
+    of the endpoint itself, ``v = (snap(Z_t + (1 - t) v) - Z_t) / (1 - t)``, so the last step lands
+    on it exactly. Euler only: Heun's second call is made at ``t = 1``, where the step is undefined.
     """
     c = model.config
     model.check_inputs(cond=cond)
@@ -349,7 +356,17 @@ def sample_flow(
 
     scale = c.guidance if guidance is None else guidance
     fn = guided(velocity, scale if h is not None else 1.0)
-    return integrate(fn, noise, steps or c.sample_steps, sampler or c.sampler, project), inside
+    method = sampler or c.sampler
+    if snap is not None:
+        if method != "euler":
+            raise ValueError(f"snapping the endpoint at every step needs the 'euler' sampler, got {method!r}")
+        flow = fn
+
+        def fn(z: Tensor, t: Tensor) -> Tensor:
+            remaining = (1 - t).view(-1, 1, 1)  # t < 1 at every Euler step
+            return (snap(z + remaining * flow(z, t), inside) - z) / remaining
+
+    return integrate(fn, noise, steps or c.sample_steps, method, project), inside
 
 
 def medoid(samples: Tensor) -> Tensor:
@@ -610,6 +627,7 @@ class SFMModel(nn.Module):
         start: Tensor | None = None,
         start_weight: float = 0.0,
         continuity: float = 0.0,
+        each_step: bool = False,
         **options,
     ) -> Tensor:
         """Binary placements ``(B * num_samples, M, L)`` integrated from noise, thresholded at 0.5
@@ -625,30 +643,45 @@ class SFMModel(nn.Module):
         neighbouring events (``Psi_geo``'s spatial term), and ``start_weight`` times ``||a_e - start||^2``
         of the first event, ``start`` ``(B, C)`` being where the trajectory is known to begin (a
         policy: where its previous chunk's plan has got to).
+
+        ``each_step`` (tiling) decodes the chain at every Euler step, not only at the end: each step
+        heads for the legal chain nearest the flow's current endpoint (:func:`sample_flow`'s
+        ``snap``), so the path stays among placements the dictionary side can produce.
         """
         if start_weight < 0 or continuity < 0:
             raise ValueError(f"start_weight and continuity must be >= 0, got {start_weight}, {continuity}")
-        if (start_weight or continuity) and self.config.placement != "tiling":
-            raise ValueError("start_weight and continuity price the tiling's chain: use placement='tiling'")
-        with self.dictionary.frozen():  # the atoms do not change between network steps
-            z1, onsets = sample_flow(self, self.dictionary.num_atoms, cond, num_samples, **options)
-            if self.config.placement == "tiling":
-                # trained on chains only: the legal chain nearest the endpoint in squared distance
-                # (choosing event e changes ||R - z1||^2 by 1 - 2 z1[e])
-                d = self.dictionary
-                atoms, widths = d.effective_atoms(), d.integer_widths()
-                cost = 1 - 2 * z1
-                if start is not None and start_weight:
-                    if start.shape != (cost.shape[0] // num_samples, self.config.channels):
-                        raise ValueError(
-                            f"start must be (B, {self.config.channels}), got {tuple(start.shape)}"
-                        )
-                    first = event_ends(atoms, widths)[0]  # (M, C)
-                    gap = first[None] - start.to(cost).repeat_interleave(num_samples, dim=0)[:, None]
-                    cost[:, :, 0] = cost[:, :, 0] + start_weight * gap.pow(2).sum(-1)
-                transition = continuity * continuity_costs(atoms, widths) if continuity else None
-                return best_chain(cost, onsets[:, 0] > 0, widths, transition)
-        return one_per_onset((z1 > 0.5).to(z1.dtype) * onsets, z1)
+        if (start_weight or continuity or each_step) and self.config.placement != "tiling":
+            raise ValueError(
+                "start_weight, continuity and each_step decode the tiling's chain: use placement='tiling'"
+            )
+        if self.config.placement != "tiling":
+            with self.dictionary.frozen():  # the atoms do not change between network steps
+                z1, onsets = sample_flow(self, self.dictionary.num_atoms, cond, num_samples, **options)
+            return one_per_onset((z1 > 0.5).to(z1.dtype) * onsets, z1)
+        with self.dictionary.frozen():
+            d = self.dictionary
+            atoms, widths = d.effective_atoms(), d.integer_widths()
+            transition = continuity * continuity_costs(atoms, widths) if continuity else None
+            first_gap = None
+            if start is not None and start_weight:
+                batch = options.get("batch_size") or (cond.shape[0] if cond is not None else 1)
+                if start.shape != (batch, self.config.channels):
+                    raise ValueError(f"start must be (B, {self.config.channels}), got {tuple(start.shape)}")
+                first = event_ends(atoms, widths)[0]  # (M, C)
+                gap = first[None] - start.to(atoms).repeat_interleave(num_samples, dim=0)[:, None]
+                first_gap = start_weight * gap.pow(2).sum(-1)  # (B * num_samples, M)
+
+            def nearest_chain(z: Tensor, inside: Tensor) -> Tensor:
+                # trained on chains only: the legal chain nearest z in squared distance
+                # (choosing event e changes ||R - z||^2 by 1 - 2 z[e])
+                cost = 1 - 2 * z
+                if first_gap is not None:
+                    cost = torch.cat([cost[:, :, :1] + first_gap[..., None], cost[:, :, 1:]], dim=2)
+                return best_chain(cost, inside[:, 0] > 0, widths, transition)
+
+            snap = nearest_chain if each_step else None
+            z1, onsets = sample_flow(self, d.num_atoms, cond, num_samples, snap=snap, **options)
+            return nearest_chain(z1, onsets)
 
     @torch.no_grad()
     def generate(self, cond: Tensor | None = None, num_samples: int = 1, **kwargs) -> Tensor:

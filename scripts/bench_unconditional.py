@@ -95,7 +95,7 @@ SMOKE_MODEL = {
 }
 SMOKE_SHAPES = ("CShape", "Sine", "Worm")
 # how a generation option names its row: "<method> (<frame>), 40 steps, continuity 4"
-OPTION_LABELS = {"steps": "{} steps", "continuity": "continuity {:g}"}
+OPTION_LABELS = {"steps": "{} steps", "continuity": "continuity {:g}", "each_step": "chain at each step"}
 
 
 # ------------------------------------------------------------------------------ data
@@ -300,6 +300,12 @@ def main(argv: list[str] | None = None) -> dict:
         "choice of the sampled chain (SFMModel.sample_placement's continuity), from the same training",
     )
     parser.add_argument(
+        "--decode-each-step",
+        action="store_true",
+        help="tiling methods: also a row of each setting with the chain decoded at every Euler step "
+        "(SFMModel.sample_placement's each_step), from the same training",
+    )
+    parser.add_argument(
         "--sample-steps",
         type=int,
         nargs="+",
@@ -364,8 +370,10 @@ def main(argv: list[str] | None = None) -> dict:
         models[name] = model.config.to_dict()
         tiling = isinstance(model, SFMModel) and model.config.placement == "tiling"
         weights = args.decode_continuity if tiling else [0.0]
-        for steps, weight in [(s, w) for s in args.sample_steps or [None] for w in weights]:
-            options = {k: v for k, v in (("steps", steps), ("continuity", weight)) if v}
+        each_step = [False, True] if tiling and args.decode_each_step else [False]
+        settings = [(s, w, e) for s in args.sample_steps or [None] for w in weights for e in each_step]
+        for steps, weight, each in settings:
+            options = {k: v for k, v in (("steps", steps), ("continuity", weight), ("each_step", each)) if v}
             row_name = ", ".join([name, *(OPTION_LABELS[k].format(v) for k, v in options.items())])
             row = {"method": row_name, "frame": frame.name, "jsd": {}, "jsd_std": {}, "train_s": train_s}
             for f, n in zip(FRACTIONS, counts, strict=True):
@@ -421,6 +429,7 @@ def main(argv: list[str] | None = None) -> dict:
         "lr": args.lr,
         "models": models,
         "decode_continuity": args.decode_continuity,
+        "decode_each_step": args.decode_each_step,
         "sample_steps": args.sample_steps,
         "seed": args.seed,
         "threads": args.threads,

@@ -155,6 +155,12 @@ def test_b5_decode_continuity_and_sample_steps_add_rows_from_the_same_training(t
     # the smoke's barely trained tiling lands on the same chains either way; the coordinates move
     assert stepped["dense (goal), 10 steps"]["jsd"] != rows["dense (goal)"]["jsd"]
 
+    snapped = {r["method"]: r for r in b5.main([*argv, "--decode-each-step"])["results"]}
+    assert snapped["sfm-tiling (goal)"]["jsd"] == rows["sfm-tiling (goal)"]["jsd"], "the plain row as before"
+    each = snapped["sfm-tiling (goal), chain at each step"]
+    assert each["train_s"] == snapped["sfm-tiling (goal)"]["train_s"], "from the same training"
+    assert not any(name.startswith("dense") and "each step" in name for name in snapped), "tiling only"
+
 
 @pytest.mark.parametrize("name", ["displacement", "absolute", "goal"])
 def test_b5_frames_round_trip_trajectories_of_different_lengths(name):

@@ -344,8 +344,12 @@ def test_sampling_bad_inputs_raise_value_errors():
         tiling.sample_placement(cond, 1, start=torch.zeros(2, 3), start_weight=1.0)
     with pytest.raises(ValueError, match="must be >= 0"):
         tiling.sample_placement(cond, 1, continuity=-1.0)
-    with pytest.raises(ValueError, match="price the tiling's chain"):
+    with pytest.raises(ValueError, match="decode the tiling's chain"):
         model.sample_placement(cond, 1, continuity=1.0)  # the encoder's placement is thresholded
+    with pytest.raises(ValueError, match="decode the tiling's chain"):
+        model.sample_placement(cond, 1, each_step=True)
+    with pytest.raises(ValueError, match="needs the 'euler' sampler"):
+        tiling.sample_placement(cond, 1, each_step=True, sampler="heun")
 
 
 def test_same_seed_same_loss_and_samples():
@@ -462,6 +466,42 @@ def test_tiling_decoding_prices_continuity_and_a_known_start():
     torch.testing.assert_close(summed_gap(smooth), summed_gap(least))
     assert (summed_gap(plain) > summed_gap(least) + 1e-6).any(), "the flow alone leaves gaps"
     assert_legal_chains(smooth, widths.round(), [16] * 6)
+
+
+def test_decoding_the_chain_at_every_step():
+    """``each_step``: every Euler step heads for the legal chain nearest the flow's endpoint. One
+    step is then the plain decoding exactly (both decode the endpoint at ``t = 0``); with more, the
+    path's last point is that step's chain itself, and the samples differ from the plain
+    decoding's (the option is not a no-op), all legal chains."""
+    torch.manual_seed(0)
+    model = small_model(placement="tiling")
+    x, cond = batch()
+    model.dictionary.init_from_segments(x)
+    with torch.no_grad():  # an untrained head predicts zero velocity: give the flow something to say
+        for p in model.velocity.parameters():
+            p.add_(0.3 * torch.randn_like(p))
+    widths = model.dictionary.integer_widths().detach()
+    noise = torch.randn(6, 8, 16)
+    one = dict(cond=cond, noise=noise, steps=1)
+    assert torch.equal(model.sample_placement(**one, each_step=True), model.sample_placement(**one))
+
+    plain = model.sample_placement(cond, noise=noise, steps=6)
+    snapped = model.sample_placement(cond, noise=noise, steps=6, each_step=True)
+    assert not torch.equal(snapped, plain)
+    assert_legal_chains(snapped, widths.round(), [16] * 6)
+
+    from lerobot_sfm.model import sample_flow
+
+    seen = []
+
+    def chain(endpoint, inside):
+        seen.append(best_chain(1 - 2 * endpoint, inside[:, 0] > 0, widths))
+        return seen[-1]
+
+    z1, _ = sample_flow(model, 8, cond, noise=noise, steps=6, snap=chain)
+    assert len(seen) == 6
+    torch.testing.assert_close(z1, seen[-1], rtol=0, atol=1e-6)  # lands on it, to float rounding
+    assert torch.equal(snapped, seen[-1]), "the sampler's chain is the last step's"
 
 
 def test_medoid_is_the_sample_nearest_the_others():

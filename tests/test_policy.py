@@ -206,6 +206,8 @@ def test_ema_averages_the_trained_weights_samples_with_them_and_round_trips(tmp_
         (dict(decode_start=-1.0, placement="tiling"), "decode_continuity and decode_start must be >= 0"),
         (dict(decode_continuity=1.0), "price the tiling's chain"),
         (dict(decode_continuity=-1.0, placement="tiling"), "must be >= 0"),
+        (dict(decode_each_step=True), "decode_each_step decodes the tiling's chain"),
+        (dict(decode_each_step=True, placement="tiling", sampler="heun"), "sampler='euler'"),
         (dict(chunk_candidates=0), "chunk_candidates must be an integer >= 1"),
         (dict(ema_decay=1.0), "ema_decay must be in"),
         (dict(temporal_ensemble_coeff=0.01), "set n_action_steps=1"),
@@ -362,6 +364,22 @@ def test_decode_start_begins_each_chunk_where_the_previous_plan_has_got_to():
     assert first_atoms() != nearest(torch.zeros(4, 2)), "the plan, not the state, decided"
     policy.reset()
     assert policy._planned_next is None, "a new episode starts from its state again"
+
+
+def test_decode_each_step_reaches_the_sampler():
+    """``decode_each_step`` is the sampler's ``each_step``: the same weights and noise give another
+    chunk with it than without, and with it exactly the chunk of the sampler called that way."""
+    plain = make_policy(placement="tiling").eval()
+    with torch.no_grad():  # an untrained head predicts zero velocity, where the option changes nothing
+        for p in plain.model.velocity.parameters():
+            p.add_(0.3 * torch.randn_like(p))
+    snapped = make_policy(placement="tiling", decode_each_step=True).eval()
+    snapped.load_state_dict(plain.state_dict())
+    obs, noise = observation(train_batch(seed=2)), torch.randn(4, 8, 8)
+    chunk = snapped.predict_action_chunk(obs, noise=noise)
+    assert not torch.equal(chunk, plain.predict_action_chunk(obs, noise=noise))
+    events = plain.model.sample_placement(plain._context(obs), noise=noise, each_step=True)
+    torch.testing.assert_close(chunk, plain._from_model_frame(plain.model.decode(events), obs))
 
 
 @pytest.mark.parametrize("frame", ["relative", "displacement", "absolute"])

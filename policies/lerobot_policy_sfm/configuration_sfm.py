@@ -70,6 +70,10 @@ class SFMConfig(PreTrainedConfig):
             between the first atom and where the previous chunk's plan has got to (at an episode's
             first chunk, the current state when actions are relative to it), each in squared model
             units per unit of distance from the flow's endpoint. Default 0.0 (the nearest chain alone).
+        decode_each_step: with ``placement="tiling"`` and the Euler sampler, decode the chain at every
+            ODE step, not only at the end: each step heads for the legal chain nearest the flow's
+            current endpoint (``SFMModel.sample_placement``'s ``each_step``), priced as above. Costs one
+            chain search per step. Default False.
         chunk_candidates: chunks sampled per observation at inference; the one nearest the others (the
             medoid, ``lerobot_sfm.model.medoid``) is used, so the policy follows the mode its samples
             agree on and its chunk is still one composition of atoms. Costs that many flow samples
@@ -158,6 +162,7 @@ class SFMConfig(PreTrainedConfig):
     sample_temperature: float = 1.0
     decode_continuity: float = 0.0
     decode_start: float = 0.0
+    decode_each_step: bool = False
     chunk_candidates: int = 1
     temporal_ensemble_coeff: float | None = None
     time_tokens: bool = False
@@ -230,6 +235,11 @@ class SFMConfig(PreTrainedConfig):
             raise ValueError(
                 "decode_continuity and decode_start price the tiling's chain: set placement='tiling' "
                 f"or leave them at 0 (placement is {self.placement!r})"
+            )
+        if self.decode_each_step and (self.placement != "tiling" or self.sampler != "euler"):
+            raise ValueError(
+                "decode_each_step decodes the tiling's chain at every Euler step: set placement='tiling' and "
+                f"sampler='euler', or leave it off (placement {self.placement!r}, sampler {self.sampler!r})"
             )
         if not 0 <= self.ema_decay < 1:
             raise ValueError(

@@ -243,6 +243,7 @@ class SFMPolicy(PreTrainedPolicy):
                 start=self._chunk_start(batch, cond.shape[0]),
                 start_weight=self.config.decode_start,
                 continuity=self.config.decode_continuity,
+                each_step=self.config.decode_each_step,
             )
             x = model.decode(events, cond if n == 1 else cond.repeat_interleave(n, dim=0))
         if n > 1:  # the candidates' medoid: the chunk the samples agree on
