@@ -306,7 +306,7 @@ def sample_flow(
     ``snap(endpoint, inside)`` maps the flow's clean endpoint at each step to a point of the data's
     support (the tiling's nearest legal chain); every Euler step then heads for that point instead
     of the endpoint itself, ``v = (snap(Z_t + (1 - t) v) - Z_t) / (1 - t)``, so the last step lands
-    on it exactly. Euler only: Heun's second call is made at ``t = 1``, where the step is undefined.
+    on it exactly. Euler only: Heun's last step calls the field at ``t = 1``, where this one is undefined.
     """
     c = model.config
     model.check_inputs(cond=cond)
