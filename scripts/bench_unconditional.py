@@ -95,7 +95,12 @@ SMOKE_MODEL = {
 }
 SMOKE_SHAPES = ("CShape", "Sine", "Worm")
 # how a generation option names its row: "<method> (<frame>), 40 steps, continuity 4"
-OPTION_LABELS = {"steps": "{} steps", "continuity": "continuity {:g}", "each_step": "chain at each step"}
+OPTION_LABELS = {
+    "steps": "{} steps",
+    "temperature": "temperature {:g}",
+    "continuity": "continuity {:g}",
+    "each_step": "chain at each step",
+}
 
 
 # ------------------------------------------------------------------------------ data
@@ -312,6 +317,14 @@ def main(argv: list[str] | None = None) -> dict:
         help="every method: one row per number of Euler steps of the flow at generation, from the same "
         "training (default: the model's sample_steps, 10)",
     )
+    parser.add_argument(
+        "--temperature",
+        type=float,
+        nargs="+",
+        help="every method: one row per std of the flow's source noise at generation, in units of its "
+        "training std (sample_flow's temperature; 0 the deterministic sample), from the same training "
+        "(default: 1)",
+    )
     add_run_args(
         parser,
         outputs="results.json, results.md, generated.png",
@@ -321,6 +334,8 @@ def main(argv: list[str] | None = None) -> dict:
     args = parser.parse_args(argv)
     if args.sample_steps and min(args.sample_steps) < 1:
         parser.error(f"--sample-steps must be >= 1 each, got {args.sample_steps}")
+    if args.temperature and min(args.temperature) < 0:
+        parser.error(f"--temperature must be >= 0 each, got {args.temperature}")
     torch.set_num_threads(args.threads)
     args.steps = args.steps or (3 if args.smoke else 2000)
     args.draws = args.draws or (2 if args.smoke else 5)
@@ -371,9 +386,15 @@ def main(argv: list[str] | None = None) -> dict:
         tiling = isinstance(model, SFMModel) and model.config.placement == "tiling"
         weights = args.decode_continuity if tiling else [0.0]
         each_step = [False, True] if tiling and args.decode_each_step else [False]
-        settings = [(s, w, e) for s in args.sample_steps or [None] for w in weights for e in each_step]
-        for steps, weight, each in settings:
-            options = {k: v for k, v in (("steps", steps), ("continuity", weight), ("each_step", each)) if v}
+        settings = [
+            {"steps": s, "temperature": t, "continuity": w, "each_step": e}
+            for s in args.sample_steps or [None]
+            for t in args.temperature or [None]
+            for w in weights
+            for e in each_step
+        ]
+        for setting in settings:  # a row per setting; the model's own where a setting is None, 0 or False
+            options = {k: v for k, v in setting.items() if v or (k == "temperature" and v is not None)}
             row_name = ", ".join([name, *(OPTION_LABELS[k].format(v) for k, v in options.items())])
             row = {"method": row_name, "frame": frame.name, "jsd": {}, "jsd_std": {}, "train_s": train_s}
             for f, n in zip(FRACTIONS, counts, strict=True):
@@ -431,6 +452,7 @@ def main(argv: list[str] | None = None) -> dict:
         "decode_continuity": args.decode_continuity,
         "decode_each_step": args.decode_each_step,
         "sample_steps": args.sample_steps,
+        "temperature": args.temperature,
         "seed": args.seed,
         "threads": args.threads,
     }

@@ -155,6 +155,11 @@ def test_b5_decode_continuity_and_sample_steps_add_rows_from_the_same_training(t
     # the smoke's barely trained tiling lands on the same chains either way; the coordinates move
     assert stepped["dense (goal), 10 steps"]["jsd"] != rows["dense (goal)"]["jsd"]
 
+    warm = {r["method"]: r for r in b5.main([*argv, "--temperature", "1", "0"])["results"]}
+    for name in ("sfm-tiling (goal)", "dense (goal)"):  # 1 is the models' own
+        assert warm[f"{name}, temperature 1"]["jsd"] == rows[name]["jsd"], name
+    assert warm["dense (goal), temperature 0"]["jsd"] != rows["dense (goal)"]["jsd"]
+
     snapped = {r["method"]: r for r in b5.main([*argv, "--decode-each-step"])["results"]}
     assert snapped["sfm-tiling (goal)"]["jsd"] == rows["sfm-tiling (goal)"]["jsd"], "the plain row as before"
     each = snapped["sfm-tiling (goal), chain at each step"]
