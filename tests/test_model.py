@@ -6,7 +6,7 @@ from torch import nn
 
 from lerobot_sfm.dense import DenseFlowConfig, DenseFlowModel
 from lerobot_sfm.flow import mean_over_draws, repeat_draws
-from lerobot_sfm.model import SFMModel, SFMModelConfig, medoid
+from lerobot_sfm.model import SFMModel, SFMModelConfig, medoid, sample_flow
 from lerobot_sfm.placement import best_chain, continuity_costs, event_ends
 
 
@@ -489,8 +489,6 @@ def test_decoding_the_chain_at_every_step():
     snapped = model.sample_placement(cond, noise=noise, steps=6, each_step=True)
     assert not torch.equal(snapped, plain)
     assert_legal_chains(snapped, widths.round(), [16] * 6)
-
-    from lerobot_sfm.model import sample_flow
 
     seen = []
 
