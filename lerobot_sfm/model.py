@@ -103,6 +103,12 @@ class SFMModelConfig:
             16``) worse; hence off.
         residual: add a small learned correction to the synthesis (METHOD's precision lever; off
             by default, so that every generated step is an atom's column verbatim).
+        context_probe: weight of an auxiliary loss in training only: a linear read-out of the context
+            features ``h`` regresses the trajectory itself, ``||x - W h||^2`` (``Psi_rec``'s form). The
+            flow's loss reaches ``h`` mostly as noise (its target is ``R - Z_0``, whose few onsets
+            are all that depend on the context), so ``h`` can learn little of what the trajectory
+            owes to the context; the read-out gives it that signal directly. Sampling never uses it:
+            the generated trajectory is still the atoms' composition. 0 (default): no read-out.
         energy: weights of the legality energy.
     """
 
@@ -134,6 +140,7 @@ class SFMModelConfig:
     context_token: bool = False
     flow_output: str = "velocity"
     residual: bool = False
+    context_probe: float = 0.0
     energy: EnergyWeights = field(default_factory=EnergyWeights)
 
     def __post_init__(self) -> None:
@@ -165,6 +172,12 @@ class SFMModelConfig:
                 "sampler='heun' needs flow_output='velocity': Heun's last corrector evaluates the field at "
                 f"t = 1, where the {self.flow_output}'s velocity (E[R | Z_t] - Z_t) / (1 - t) is undefined; "
                 "use 'euler'"
+            )
+        if self.context_probe < 0:
+            raise ValueError(f"context_probe must be >= 0 (0: no read-out), got {self.context_probe}")
+        if self.context_probe and self.cond_dim == 0:
+            raise ValueError(
+                "context_probe reads the context out: it needs a conditional model (cond_dim > 0)"
             )
         if self.dim % self.heads:
             raise ValueError(f"dim ({self.dim}) must be divisible by heads ({self.heads})")
@@ -440,6 +453,8 @@ class SFMModel(nn.Module):
             if c.residual
             else None
         )
+        # training-only read-out of the trajectory from the context (context_probe)
+        self.context_readout = nn.Linear(c.dim, c.channels * c.length) if c.context_probe else None
 
     # ----------------------------------------------------------------------------- input checks
     def check_inputs(
@@ -614,6 +629,10 @@ class SFMModel(nn.Module):
             composed = x_dec.detach()
             parts["residual"] = reconstruction(x, composed + self.residual(composed, h), valid)
             loss = loss + parts["residual"]
+        if self.context_readout is not None and h is not None:
+            read = self.context_readout(h).view(b, c.channels, c.length)
+            parts["probe"] = reconstruction(x, read, valid)
+            loss = loss + c.context_probe * parts["probe"]
         parts.update(psi_dec=psi_dec, flow=fm, psi_flow=psi_flow, events=r_dec.detach().sum((1, 2)))
         return loss, parts
 

@@ -390,6 +390,44 @@ def test_residual_correction_learns_what_the_composition_misses_and_leaves_the_a
     assert model.generate(cond, num_samples=2).shape == (6, 2, 2, 16)
 
 
+def test_context_probe_reads_the_trajectory_out_of_the_context_in_training_only():
+    torch.manual_seed(0)
+    model = small_model(placement="tiling", context_probe=0.5)
+    x, cond = batch()
+    model.dictionary.init_from_segments(x)
+    loss, parts = model.loss(x, cond=cond)
+    assert parts["probe"].shape == (6,) and float(parts["probe"].mean()) > 0
+    torch.testing.assert_close(
+        loss, parts["psi_dec"] + parts["flow"] + 0.1 * parts["psi_flow"] + 0.5 * parts["probe"]
+    )
+    parts["probe"].mean().backward()
+    assert float(model.context_readout.weight.grad.abs().sum()) > 0
+    assert sum(float(p.grad.abs().sum()) for p in model.context_encoder.parameters()) > 0, (
+        "h must learn from it"
+    )
+    assert all(p.grad is None for p in model.velocity.parameters()), "the read-out must not touch the flow"
+    # fitted, it says the trajectories from their contexts
+    opt = torch.optim.Adam(
+        [*model.context_encoder.parameters(), *model.context_readout.parameters()], lr=1e-2
+    )
+    first = float(parts["probe"].mean())
+    for _ in range(100):
+        opt.zero_grad()
+        model.loss(x, cond=cond)[1]["probe"].mean().backward()
+        opt.step()
+    assert float(model.loss(x, cond=cond)[1]["probe"].mean()) < 0.2 * first
+    # sampling never reads it: the same weights without the read-out give the same chunks
+    plain = small_model(placement="tiling")
+    state = {k: v for k, v in model.state_dict().items() if not k.startswith("context_readout")}
+    plain.load_state_dict(state)
+    noise = torch.randn(6, 8, 16)
+    torch.testing.assert_close(model.generate(cond, noise=noise), plain.generate(cond, noise=noise))
+    with pytest.raises(ValueError, match="context_probe must be >= 0"):
+        small_model(context_probe=-1.0)
+    with pytest.raises(ValueError, match="needs a conditional model"):
+        small_model(context_probe=1.0, cond_dim=0)
+
+
 def test_tiling_placement_learns_the_atoms_without_an_encoder():
     torch.manual_seed(0)
     model = small_model(placement="tiling")

@@ -94,6 +94,10 @@ class SFMConfig(PreTrainedConfig):
         residual: add a small learned correction (context-conditioned conv net) to the composed
             chunk, for precision finer than the atoms; the events stay readable in ``last_events``.
             Default False (the chunk is the atoms' columns verbatim).
+        context_probe: weight of a training-only read-out that regresses the action chunk linearly
+            from the observation context (``SFMModelConfig.context_probe``), so the context encoder
+            learns what the chunk owes to the observation, which the flow's noisy loss tells it little
+            of. Chunks are still sampled from the flow and composed of atoms. Default 0.0 (none).
         detach_target: stop the flow-matching gradient at its target, the dictionary side's placement
             (``SFMModelConfig.detach_target``): the atoms and the placement encoder then learn only to
             account for the actions, not to be easy for the flow to predict. Default False.
@@ -169,6 +173,7 @@ class SFMConfig(PreTrainedConfig):
     context_token: bool = False
     flow_output: str = "velocity"
     residual: bool = False
+    context_probe: float = 0.0
     detach_target: bool = False
     init_atoms_from_data: bool = True
     learn_atoms: bool = True

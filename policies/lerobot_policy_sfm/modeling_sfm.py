@@ -97,6 +97,7 @@ class SFMPolicy(PreTrainedPolicy):
                 context_token=config.context_token,
                 flow_output=config.flow_output,
                 residual=config.residual,
+                context_probe=config.context_probe,
                 detach_target=config.detach_target,
                 energy=config.energy_weights,
             )
