@@ -152,6 +152,8 @@ class VelocityNet(ConditionedTransformer):
         cond_dim: size of the context vector ``h`` (0: unconditional only).
         time_tokens: add one token per time step beside the atom tokens (see below).
         context_token: the context also enters as a token (:meth:`add_context_token`).
+        hint: each atom token also embeds an ``L``-vector of context features of its own
+            (``forward``'s ``hint``, ``(B, M, L)``), added to the embedding of its onset row.
 
     With ``time_tokens``, step ``t``'s token is the sum of the embeddings of the atoms whose onset
     probability sits in column ``t`` (``Z_t[:, t]^T`` times the atom tokens) plus a position
@@ -172,6 +174,7 @@ class VelocityNet(ConditionedTransformer):
         cond_dim: int = 0,
         time_tokens: bool = False,
         context_token: bool = False,
+        hint: bool = False,
     ) -> None:
         super().__init__()
         self.length, self.dim = length, dim
@@ -192,6 +195,11 @@ class VelocityNet(ConditionedTransformer):
             nn.init.zeros_(self.step_head.bias)
         if context_token:
             self.add_context_token()
+        self.hint_in = None
+        if hint:  # registered last and zero-initialised: an untrained hint changes nothing
+            self.hint_in = nn.Linear(length, dim)
+            nn.init.zeros_(self.hint_in.weight)
+            nn.init.zeros_(self.hint_in.bias)
 
     def forward(
         self,
@@ -202,6 +210,7 @@ class VelocityNet(ConditionedTransformer):
         context: Tensor | None = None,
         drop: Tensor | None = None,
         valid_len: Tensor | None = None,
+        hint: Tensor | None = None,
     ) -> Tensor:
         b = z_t.shape[0]
         if valid_len is None:
@@ -211,6 +220,10 @@ class VelocityNet(ConditionedTransformer):
         )
         time = self.time(sinusoidal(t * 1000, self.dim))  # once: in the tokens and in the condition
         tokens = self.row_in(z_t) + atom_tokens[None]
+        if hint is not None:
+            if self.hint_in is None:
+                raise ValueError("this network was built without hint=True, so it cannot read a hint")
+            tokens = tokens + self.hint_in(hint)
         if self.step_head is None:
             return self.head(self.features(tokens, time, context, drop, valid_len))
         m = z_t.shape[1]

@@ -31,6 +31,7 @@ from .placement import (
     binarize,
     continuity_costs,
     decompose,
+    event_costs,
     event_ends,
     gate,
     one_per_onset,
@@ -109,6 +110,11 @@ class SFMModelConfig:
             are all that depend on the context), so ``h`` can learn little of what the trajectory
             owes to the context; the read-out gives it that signal directly. Sampling never uses it:
             the generated trajectory is still the atoms' composition. 0 (default): no read-out.
+        context_hint: with ``context_probe``, the flow's network also sees, in every atom's token,
+            how well that atom matches the read-out's trajectory at each onset (the tiling's
+            per-step matching cost, :func:`lerobot_sfm.placement.event_costs`): the context then
+            reaches each atom token by its own row, not only through the modulation all tokens share.
+            Dropped with the context (guidance's null branch sees no hint). Default False.
         energy: weights of the legality energy.
     """
 
@@ -141,6 +147,7 @@ class SFMModelConfig:
     flow_output: str = "velocity"
     residual: bool = False
     context_probe: float = 0.0
+    context_hint: bool = False
     energy: EnergyWeights = field(default_factory=EnergyWeights)
 
     def __post_init__(self) -> None:
@@ -178,6 +185,10 @@ class SFMModelConfig:
         if self.context_probe and self.cond_dim == 0:
             raise ValueError(
                 "context_probe reads the context out: it needs a conditional model (cond_dim > 0)"
+            )
+        if self.context_hint and not self.context_probe:
+            raise ValueError(
+                "context_hint matches atoms against the context's read-out: set context_probe > 0"
             )
         if self.dim % self.heads:
             raise ValueError(f"dim ({self.dim}) must be divisible by heads ({self.heads})")
@@ -447,6 +458,7 @@ class SFMModel(nn.Module):
             cond_dim=c.dim if c.cond_dim else 0,
             time_tokens=c.time_tokens,
             context_token=c.context_token,
+            hint=c.context_hint,
         )
         self.residual = (
             ResidualCorrection(c.channels, c.dim if c.cond_dim else 0, c.encoder_hidden)
@@ -577,7 +589,26 @@ class SFMModel(nn.Module):
     ) -> Tensor:
         """The velocity network's raw ``(B, M, L)`` output: velocities, onset logits or endpoints (``flow_output``)."""
         d = self.dictionary
-        return self.velocity(z, t, d.soft_widths(), d.effective_atoms(), h, drop, valid_len)
+        hint = None
+        if self.config.context_hint and h is not None:
+            hint = self.context_match(h)
+            if drop is not None:  # the null context carries no hint either
+                hint = hint * (~drop).to(hint.dtype)[:, None, None]
+        return self.velocity(z, t, d.soft_widths(), d.effective_atoms(), h, drop, valid_len, hint)
+
+    def context_readout_trajectory(self, h: Tensor) -> Tensor:
+        """``(B, C, L)``: the trajectory the read-out says from context features ``h`` (``context_probe``)."""
+        return self.context_readout(h).view(h.shape[0], self.config.channels, self.config.length)
+
+    def context_match(self, h: Tensor) -> Tensor:
+        """``(B, M, L)``: per-step matching cost of atom ``j`` starting at step ``k`` against the
+        read-out's trajectory (``context_hint``); the atoms enter as constants, so the hint never
+        bends the dictionary."""
+        d = self.dictionary
+        read = self.context_readout_trajectory(h)
+        inside = torch.ones(read.shape[0], read.shape[2], device=read.device)
+        masks = d.length_masks().detach()
+        return event_costs(read, inside, d.effective_atoms().detach(), masks, mean=True)
 
     def loss(
         self,
@@ -630,8 +661,7 @@ class SFMModel(nn.Module):
             parts["residual"] = reconstruction(x, composed + self.residual(composed, h), valid)
             loss = loss + parts["residual"]
         if self.context_readout is not None and h is not None:
-            read = self.context_readout(h).view(b, c.channels, c.length)
-            parts["probe"] = reconstruction(x, read, valid)
+            parts["probe"] = reconstruction(x, self.context_readout_trajectory(h), valid)
             loss = loss + c.context_probe * parts["probe"]
         parts.update(psi_dec=psi_dec, flow=fm, psi_flow=psi_flow, events=r_dec.detach().sum((1, 2)))
         return loss, parts

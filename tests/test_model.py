@@ -428,6 +428,45 @@ def test_context_probe_reads_the_trajectory_out_of_the_context_in_training_only(
         small_model(context_probe=1.0, cond_dim=0)
 
 
+def test_context_hint_gives_each_atom_token_its_match_to_the_read_out():
+    torch.manual_seed(0)
+    x, cond = batch()
+    hinted = small_model(placement="tiling", context_probe=1.0, context_hint=True)
+    hinted.dictionary.init_from_segments(x)
+    h = hinted.encode_context(cond)
+    read = hinted.context_readout_trajectory(h)
+    match = hinted.context_match(h)
+    d = hinted.dictionary
+    j, k = 3, 5  # atom 3 at onset 5, by hand: its mean squared gap to the read-out over its steps
+    mask = d.length_masks()[j]
+    steps = torch.arange(d.max_len)
+    inside = (k + steps) < 16
+    gap = ((read[0][:, (k + steps)[inside]] - d.effective_atoms()[j][:, inside]) ** 2).sum(0)
+    torch.testing.assert_close(match[0, j, k], (gap * mask[inside]).sum() / mask[inside].sum())
+    # zero-initialised: before training the hint changes nothing
+    plain = small_model(placement="tiling", context_probe=1.0)
+    plain.load_state_dict({k: v for k, v in hinted.state_dict().items() if "hint_in" not in k})
+    z, t = torch.randn(6, 8, 16), torch.rand(6)
+    torch.testing.assert_close(hinted.velocity_field(z, t, h), plain.velocity_field(z, t, h))
+    opt = torch.optim.SGD(hinted.parameters(), lr=0.1)  # past the zero head, the loss reaches the hint
+    for _ in range(3):
+        opt.zero_grad()
+        hinted.loss(x, cond=cond)[0].mean().backward()
+        opt.step()
+    assert float(hinted.velocity.hint_in.weight.grad.abs().sum()) > 0, (
+        "the flow's loss trains the hint's embedding"
+    )
+    with torch.no_grad():
+        hinted.velocity.hint_in.weight.normal_()
+    other = hinted.encode_context(cond.flip(0))
+    assert not torch.allclose(hinted.velocity_field(z, t, h), hinted.velocity_field(z, t, other))
+    # the null context (guidance, context dropout) carries no hint: the field no longer reads the context
+    null = torch.ones(6, dtype=torch.bool)
+    torch.testing.assert_close(hinted.velocity_field(z, t, h, null), hinted.velocity_field(z, t, other, null))
+    with pytest.raises(ValueError, match="set context_probe > 0"):
+        small_model(context_hint=True)
+
+
 def test_tiling_placement_learns_the_atoms_without_an_encoder():
     torch.manual_seed(0)
     model = small_model(placement="tiling")

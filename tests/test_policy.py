@@ -270,8 +270,9 @@ def test_forward_reports_loss_and_energy_terms():
     assert drawn.model.config.flow_draws == 3, "--policy.flow_draws reaches the model"
     per_sample, _ = drawn.forward(train_batch(), reduction="none")
     assert per_sample.shape == (4,), "several draws still give one loss per chunk"
-    probed = make_policy(context_probe=0.5)
+    probed = make_policy(context_probe=0.5, context_hint=True)
     assert probed.model.config.context_probe == 0.5, "--policy.context_probe reaches the model"
+    assert probed.model.velocity.hint_in is not None, "--policy.context_hint reaches the model"
     assert probed.forward(train_batch())[1]["probe"] > 0, "the read-out's loss is logged"
 
 

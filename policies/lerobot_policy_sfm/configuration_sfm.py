@@ -98,6 +98,9 @@ class SFMConfig(PreTrainedConfig):
             from the observation context (``SFMModelConfig.context_probe``), so the context encoder
             learns what the chunk owes to the observation, which the flow's noisy loss tells it little
             of. Chunks are still sampled from the flow and composed of atoms. Default 0.0 (none).
+        context_hint: with ``context_probe``, every atom's token in the flow's network also sees how
+            well that atom matches the read-out's chunk at each step (``SFMModelConfig.context_hint``).
+            Default False.
         detach_target: stop the flow-matching gradient at its target, the dictionary side's placement
             (``SFMModelConfig.detach_target``): the atoms and the placement encoder then learn only to
             account for the actions, not to be easy for the flow to predict. Default False.
@@ -174,6 +177,7 @@ class SFMConfig(PreTrainedConfig):
     flow_output: str = "velocity"
     residual: bool = False
     context_probe: float = 0.0
+    context_hint: bool = False
     detach_target: bool = False
     init_atoms_from_data: bool = True
     learn_atoms: bool = True

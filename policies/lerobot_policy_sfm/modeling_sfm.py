@@ -98,6 +98,7 @@ class SFMPolicy(PreTrainedPolicy):
                 flow_output=config.flow_output,
                 residual=config.residual,
                 context_probe=config.context_probe,
+                context_hint=config.context_hint,
                 detach_target=config.detach_target,
                 energy=config.energy_weights,
             )
