@@ -16,6 +16,8 @@ before the policy replans), over the whole chunk, and at step 0, of:
 - the policy's sampled chunks, once with the checkpoint's inference settings and once per ``--set``
   (comma-separated ``field=value`` of ``sample_temperature``, ``decode_continuity``,
   ``decode_start``, ``chunk_candidates``). Each chunk is an episode's first (no earlier plan);
+- with ``context_probe``, the read-out's own chunk (a linear map of the context features): what the
+  context encoder has learnt of the chunk, which the flow may or may not use;
 - the same sampling (the checkpoint's settings) from another frame's observation, and from none
   (the flow's null context): how much the chunks owe to what the policy observes;
 - the demonstrated chunk of the nearest observation in another episode (among ``--neighbours``
@@ -145,6 +147,12 @@ def main(argv: list[str] | None = None) -> list[dict]:
             label = ", ".join(f"{k}={v}" for k, v in settings.items()) or "checkpoint's settings"
             add(f"sampled chunk ({label})", policy.predict_action_chunk(observations))
         policy.config = cfg
+        if model.context_readout is not None:  # context_probe: what the context says, linearly, with no flow
+            read = model.context_readout_trajectory(model.encode_context(policy._context(observations)))
+            add(
+                "the context read-out's chunk (context_probe; trains the context, never sampled)",
+                policy._from_model_frame(read, observations),
+            )
         # does the flow use its observation? the same sampling, the context of another frame / none
         context = policy._context(observations)
         shuffled = context[torch.randperm(len(context), generator=torch.Generator().manual_seed(args.seed))]

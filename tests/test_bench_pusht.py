@@ -205,3 +205,34 @@ def test_chunk_errors_measure_the_policys_chunks_against_the_demonstrations(sfm_
     assert rows[-1]["step 0"] == pytest.approx(sum(gaps) / len(gaps), rel=1e-4)
     with pytest.raises(SystemExit):
         chunk_errors.main([*argv, "--set", "guidance=2"])  # not an inference field of the policy
+
+
+@pytest.mark.slow
+def test_chunk_errors_score_the_context_read_out_of_a_probed_checkpoint(
+    sfm_checkpoint, pusht_dataset, tmp_path
+):
+    """With context_probe the script adds the read-out's chunk; a zero read-out (zero weights and
+    bias) says "no motion" in the relative frame, so its row must equal holding the current state."""
+    import torch
+    from safetensors.torch import load_file, save_file
+
+    probed = tmp_path / "probed"
+    shutil.copytree(sfm_checkpoint, probed)
+    config = json.loads((probed / "config.json").read_text())
+    config["context_probe"] = 1.0
+    (probed / "config.json").write_text(json.dumps(config))
+    weights = load_file(probed / "model.safetensors")
+    size = config["chunk_size"] * config["output_features"]["action"]["shape"][0]
+    for prefix in {k.split("context_encoder.")[0] for k in weights if "context_encoder." in k}:
+        weights[f"{prefix}context_readout.weight"] = torch.zeros(size, config["dim"])
+        weights[f"{prefix}context_readout.bias"] = torch.zeros(size)
+    save_file(weights, probed / "model.safetensors")
+    argv = ["--policy-path", str(probed), "--root", str(pusht_dataset), "--repo-id", REPO_ID]
+    rows = {
+        r["chunk"]: r for r in script("chunk_errors").main([*argv, "--frames", "16", "--neighbours", "0"])
+    }
+    read = rows["the context read-out's chunk (context_probe; trains the context, never sampled)"]
+    held = rows["hold the current state"]
+    for column in read:
+        if column != "chunk":
+            assert read[column] == pytest.approx(held[column], rel=1e-5), column
