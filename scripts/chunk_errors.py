@@ -135,7 +135,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
     with torch.no_grad():
         model = policy.inference_model
         x = policy._to_model_frame(actions, observations)
-        composed = model.decode(model.infer_placement(x, valid, sample=False), policy._context(observations))
+        context = policy._context(observations)  # the flow's condition, the same for every row below
+        composed = model.decode(model.infer_placement(x, valid, sample=False), context)
         add(
             "the atoms' composition of the demonstrated chunk",
             policy._from_model_frame(composed, observations),
@@ -148,13 +149,12 @@ def main(argv: list[str] | None = None) -> list[dict]:
             add(f"sampled chunk ({label})", policy.predict_action_chunk(observations))
         policy.config = cfg
         if model.context_readout is not None:  # context_probe: what the context says, linearly, with no flow
-            read = model.context_readout_trajectory(model.encode_context(policy._context(observations)))
+            read = model.context_readout_trajectory(model.encode_context(context))
             add(
                 "the context read-out's chunk (context_probe; trains the context, never sampled)",
                 policy._from_model_frame(read, observations),
             )
         # does the flow use its observation? the same sampling, the context of another frame / none
-        context = policy._context(observations)
         shuffled = context[torch.randperm(len(context), generator=torch.Generator().manual_seed(args.seed))]
         for name, row_context, guidance in [
             ("another frame's observation as context", shuffled, None),
@@ -170,8 +170,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
 
         if args.neighbours:
             pool, _, pool_episodes = load(args.neighbours)
-            context, pool_context = policy._context(observations), policy._context(pool)
-            distance = torch.cdist(context, pool_context)
+            distance = torch.cdist(context, policy._context(pool))
             distance[episodes[:, None] == pool_episodes[None]] = float("inf")  # not the same demonstration
             nearest = distance.argmin(1)
             chunk = pool[ACTION][nearest]
