@@ -22,6 +22,14 @@ import numpy as np
 ZARR_NAME = "pusht_cchi_v7_replay.zarr"
 TASK = "Push the T-shaped block onto the T-shaped target."
 
+# PushT is symmetric about the goal T's axis: the line through the goal (256, 256) at angle 3 pi / 4
+# (the T's stem points along (-1, 1) at the goal angle pi / 4), which maps the square workspace onto
+# itself too (walls at 5 and 506: one pixel off). A point (x, y) mirrors to (512 - y, 512 - x); the
+# T's keypoints (``PushTEnv.get_keypoints``, in pymunk's vertex order) swap pairwise, left for right.
+# tests/test_augment.py checks both against gym-pusht's own keypoints of mirrored poses.
+MIRROR_LINE = (256.0, 256.0, -1.0, 1.0)
+MIRROR_KEYPOINT_ORDER = (1, 0, 3, 2, 5, 4, 7, 6)
+
 
 def shared_data_dir() -> Path:
     """The shared data folder: ``$SFM_SHARED_DATA``, else ``../shared/data`` from the repository root."""

@@ -9,6 +9,7 @@ from lerobot.optim.optimizers import AdamWConfig
 from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
+from lerobot_sfm.augment import reflection_affine
 from lerobot_sfm.model import FLOW_OUTPUTS, check_flow_draws
 
 ACTION_FRAMES = ("relative", "displacement", "absolute")
@@ -56,6 +57,16 @@ class SFMConfig(PreTrainedConfig):
             environment-state observations the flow is conditioned on (not to the state the actions
             are relative to, nor at inference): robustness to the states a closed loop drifts into.
             Default 0.0 (none).
+        mirror_line: ``[px, py, dx, dy]``, a line of symmetry of the task in raw (unnormalized) units:
+            in training, each sample is mirrored about it with probability ``mirror_prob`` (every 2-D
+            point of the state, environment state and action features reflected; see
+            ``lerobot_sfm.augment``), doubling the demonstrations a symmetric task has. PushT's is
+            ``lerobot_sfm.data.pusht.MIRROR_LINE``, ``[256, 256, -1, 1]``. Point features only (not with
+            image features). Default None (no mirroring).
+        mirror_keypoint_order: for the environment state's points, the point whose reflection lands in
+            each slot (the left corner of a symmetric object becomes the right one); PushT's T is
+            ``MIRROR_KEYPOINT_ORDER``, ``[1, 0, 3, 2, 5, 4, 7, 6]``. Default None (each point keeps its slot).
+        mirror_prob: probability that a training sample is mirrored. Default 0.5.
         guidance: guidance scale at sampling, 1 = none. Default 1.0.
         sample_steps: ODE steps at sampling. Default 10.
         sampler: ``"euler"`` or ``"heun"``. Default ``"euler"``.
@@ -172,6 +183,9 @@ class SFMConfig(PreTrainedConfig):
     beta: float = 0.1
     p_uncond: float = 0.1
     observation_noise: float = 0.0
+    mirror_line: list[float] | None = None
+    mirror_keypoint_order: list[int] | None = None
+    mirror_prob: float = 0.5
     guidance: float = 1.0
     sample_steps: int = 10
     sampler: str = "euler"
@@ -247,6 +261,14 @@ class SFMConfig(PreTrainedConfig):
             )
         if self.observation_noise < 0:
             raise ValueError(f"observation_noise must be >= 0 (0: none), got {self.observation_noise}")
+        if self.mirror_line is not None:
+            reflection_affine(self.mirror_line, 1)  # raises on a malformed line
+            if not 0 < self.mirror_prob <= 1:
+                raise ValueError(f"mirror_prob must be in (0, 1], got {self.mirror_prob}")
+        elif self.mirror_keypoint_order is not None:
+            raise ValueError(
+                "mirror_keypoint_order orders the points mirrored about mirror_line: set mirror_line too"
+            )
         if self.decode_continuity < 0 or self.decode_start < 0:
             raise ValueError(
                 f"decode_continuity and decode_start must be >= 0 (0: not priced), got "
@@ -352,9 +374,37 @@ class SFMConfig(PreTrainedConfig):
                 f"('observation.image*'); the inputs are {sorted(self.input_features or {})}: add one of them to "
                 f"the dataset (e.g. scripts/convert_pusht.py writes all three) or map yours with --rename_map"
             )
+        if self.mirror_line is not None:
+            self._validate_mirror_features()
         shapes = {tuple(ft.shape) for ft in self.image_features.values()}
         if len(shapes) > 1:
             raise ValueError(f"all image features must have one shape, got {sorted(shapes)}")
+
+    def _validate_mirror_features(self) -> None:
+        if self.image_features:
+            raise ValueError(
+                f"mirror_line reflects point features, not images ({sorted(self.image_features)}): "
+                "train without mirror_line, or without the image features"
+            )
+        features = {
+            ACTION: self.action_feature,
+            OBS_STATE: self.robot_state_feature,
+            OBS_ENV_STATE: self.env_state_feature,
+        }
+        for key, feature in features.items():
+            if feature is not None and (len(feature.shape) != 1 or feature.shape[0] % 2):
+                raise ValueError(
+                    f"mirror_line reflects 2-D points [x0, y0, x1, y1, ...], but '{key}' has shape "
+                    f"{tuple(feature.shape)}: train without mirror_line"
+                )
+        order = self.mirror_keypoint_order
+        if order is not None:
+            points = 0 if self.env_state_feature is None else self.env_state_feature.shape[0] // 2
+            if sorted(order) != list(range(points)):
+                raise ValueError(
+                    f"mirror_keypoint_order must be a permutation of the environment state's {points} points "
+                    f"(0..{points - 1}), got {list(order)}"
+                )
 
     @property
     def observation_delta_indices(self) -> list[int]:

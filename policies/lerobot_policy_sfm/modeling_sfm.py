@@ -19,6 +19,7 @@ from pathlib import Path
 
 import torch
 from draccus.utils import DecodingError
+from lerobot.configs import NormalizationMode
 from lerobot.policies.act.modeling_act import ACTTemporalEnsembler
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.policies.utils import populate_queues
@@ -27,6 +28,7 @@ from safetensors import SafetensorError
 from torch import Tensor
 
 from lerobot_sfm import hub
+from lerobot_sfm.augment import in_normalized_units, mirror_rows, reflection_affine
 from lerobot_sfm.library import PrimitiveLibrary, atomic_write, load_library, upload_folder
 from lerobot_sfm.model import SFMModel, SFMModelConfig, check_finite, medoid
 from lerobot_sfm.placement import Event
@@ -43,6 +45,30 @@ _LOADING_PRETRAINED: ContextVar[bool] = ContextVar("sfm_loading_pretrained", def
 def _default_frame_scale(state_dict: dict, prefix: str, *args) -> None:
     """Checkpoints saved before ``frame_scale`` existed were trained unscaled: load them with 1."""
     state_dict.setdefault(f"{prefix}frame_scale", torch.tensor(1.0))
+
+
+def _buffer_name(key: str) -> str:
+    return key.replace(".", "_")
+
+
+def _raw_units(dataset_stats: dict, key: str, mode: NormalizationMode) -> tuple[Tensor, Tensor]:
+    """``(scale, shift)`` per dimension with raw ``= scale * normalized + shift``, as LeRobot's
+    normalizer maps ``key`` in ``mode``."""
+    stats = {
+        name: torch.as_tensor(value, dtype=torch.float32).flatten()
+        for name, value in dataset_stats[key].items()
+    }
+    if mode is NormalizationMode.MIN_MAX:
+        span = stats["max"] - stats["min"]
+        return torch.where(span == 0, torch.tensor(1e-8), span) / 2, (stats["max"] + stats["min"]) / 2
+    if mode is NormalizationMode.MEAN_STD:
+        return stats["std"] + 1e-8, stats["mean"]
+    if mode is NormalizationMode.IDENTITY:
+        return torch.ones_like(next(iter(stats.values()))), torch.zeros_like(next(iter(stats.values())))
+    raise ValueError(
+        f"mirror_line supports MIN_MAX, MEAN_STD and IDENTITY normalization, but '{key}' uses {mode}: "
+        "set normalization_mapping for it to one of those, or train without mirror_line"
+    )
 
 
 class SFMPolicy(PreTrainedPolicy):
@@ -115,6 +141,7 @@ class SFMPolicy(PreTrainedPolicy):
         # frame, so that the energy weights and the matching scale see O(1) values whatever the frame.
         self.register_buffer("frame_scale", torch.tensor(1.0))
         self._register_load_state_dict_pre_hook(_default_frame_scale)
+        self.mirror_keys = self._register_mirror(dataset_stats) if config.mirror_line is not None else []
         if config.init_library is not None and not _LOADING_PRETRAINED.get():
             self._init_from_library(config.init_library)
         self._last_placement: Tensor | None = None
@@ -186,6 +213,8 @@ class SFMPolicy(PreTrainedPolicy):
                 f"{tuple(actions.shape)}: the dataset's actions do not match the policy's output feature"
             )
         check_finite(ACTION, actions)
+        if self.training and self.mirror_keys:
+            batch, actions = self._mirror(batch, actions)
         pad = batch.get(f"{ACTION}_is_pad")
         valid = None if pad is None else ~pad.bool()
         if self.training and not bool(self.atoms_initialized):
@@ -195,6 +224,44 @@ class SFMPolicy(PreTrainedPolicy):
         loss, parts = self.model.loss(x, valid, self._context(batch, noise))
         info = {k: float(v.detach().float().mean()) for k, v in parts.items()}
         return (loss.mean() if reduction == "mean" else loss), info
+
+    def _register_mirror(self, dataset_stats: dict | None) -> list[str]:
+        """The mirror map (``config.mirror_line``) of each point feature, in the normalized units the
+        batches arrive in, as buffers: saved with the weights, so a resumed run mirrors alike."""
+        keys = [k for k in (OBS_STATE, OBS_ENV_STATE) if k in self.config.input_features] + [ACTION]
+        for key in keys:
+            feature = self.config.output_features[key] if key == ACTION else self.config.input_features[key]
+            order = self.config.mirror_keypoint_order if key == OBS_ENV_STATE else None
+            matrix, offset = reflection_affine(self.config.mirror_line, feature.shape[0] // 2, order)
+            if dataset_stats is not None:
+                mode = NormalizationMode(
+                    self.config.normalization_mapping.get(feature.type.value, "IDENTITY")
+                )
+                matrix, offset = in_normalized_units(matrix, offset, *_raw_units(dataset_stats, key, mode))
+            self.register_buffer(f"mirror_matrix_{_buffer_name(key)}", matrix)
+            self.register_buffer(f"mirror_offset_{_buffer_name(key)}", offset)
+        # False until the maps are in normalized units: built from the dataset's stats or loaded
+        self.register_buffer("mirror_ready", torch.tensor(dataset_stats is not None))
+        return keys
+
+    def _mirror(self, batch: dict[str, Tensor], actions: Tensor) -> tuple[dict[str, Tensor], Tensor]:
+        """A copy of the batch with each sample mirrored with probability ``config.mirror_prob``."""
+        if not bool(self.mirror_ready):
+            raise ValueError(
+                "mirror_line needs the dataset's stats to mirror normalized batches, and this policy was "
+                "built without them: train through lerobot-train (which passes them), or build the policy "
+                "with SFMPolicy(config, dataset_stats=LeRobotDataset(...).meta.stats)"
+            )
+        rows = torch.rand(actions.shape[0], device=actions.device) < self.config.mirror_prob
+        batch = dict(batch)
+        for key in self.mirror_keys:
+            matrix = getattr(self, f"mirror_matrix_{_buffer_name(key)}")
+            offset = getattr(self, f"mirror_offset_{_buffer_name(key)}")
+            if key == ACTION:
+                actions = mirror_rows(actions, matrix, offset, rows)
+            else:
+                batch[key] = mirror_rows(batch[key], matrix, offset, rows)
+        return batch, actions
 
     @torch.no_grad()
     def _calibrate(self, actions: Tensor, batch: dict[str, Tensor], valid: Tensor | None) -> None:
