@@ -73,13 +73,21 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_data_args(p)
     p.add_argument("--sizes", nargs="+", default=["N", "2N", "3N"], help="dictionary sizes: kN or an integer")
+    p.add_argument(
+        "--rows",
+        nargs="+",
+        type=int,
+        default=None,
+        help="run only these rows (0-based, in the table's order): two processes with the same --out and "
+        "--reuse split the table, and a last --reuse run without --rows tables every row",
+    )
     add_common_args(p)
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     cfg = settings(args)
     root, scenarios, source = prepare_root(args)
 
-    rows, order = [], []
+    rows = []
     for scenario in scenarios:
         train, val, test = load_scenario(root, scenario, args.smoke, args.val_windows)
         n = min(len(train), SMOKE_WINDOWS) if args.smoke else len(train)  # smoke: keep dictionaries tiny
@@ -87,22 +95,25 @@ def main(argv: list[str] | None = None) -> int:
             f"[{scenario}] train {len(train)} (N = {n}), val {len(val)}, test {len(test)} windows", flush=True
         )
         for i, (label, method, frame, overrides) in enumerate(variants(args, cfg, n)):
+            if args.rows is not None and i not in args.rows:
+                continue
             row = run_method(
                 method, train, val, test, OBS, args, cfg, label, frame, group=scenario, **overrides
             )
-            # rows line up across scenarios by position (a size label's M depends on the scenario's N)
             atoms = overrides.get("num_atoms", cfg["sfm"]["num_atoms"]) if method == "sfm" else None
             row.update(scenario=scenario, variant=i, frame=frame, overrides=overrides, num_atoms=atoms)
             row["train_windows"] = len(train)
             rows.append(row)
-            if len(order) <= i:
-                order.append(label)
             print(f"[{scenario}] {label}: ADE {row['ade']:.3f}, FDE {row['fde']:.3f}", flush=True)
 
-    by_variant = average([{**r, "method": order[r["variant"]]} for r in rows], scenarios, "scenario")
+    # rows line up across scenarios by their first scenario's label (a size label's M depends on N)
+    first_label = {r["variant"]: r["method"] for r in reversed(rows)}
+    by_variant = average([{**r, "method": first_label[r["variant"]]} for r in rows], scenarios, "scenario")
     lines = ["| variant | M | ADE | FDE | FDE/ADE |", "|---|---|---|---|---|"]
-    for i, (label, m) in enumerate(by_variant.items()):
-        atoms = "/".join(dict.fromkeys(str(r["num_atoms"]) for r in rows if r["variant"] == i))
+    for label, m in by_variant.items():
+        atoms = "/".join(
+            dict.fromkeys(str(r["num_atoms"]) for r in rows if first_label[r["variant"]] == label)
+        )
         atoms = "-" if atoms == "None" else atoms
         lines.append(
             f"| {label} | {atoms} | {m['ade']:.3f} | {m['fde']:.3f} | {fde_ade_ratio(m['fde'], m['ade']):.2f} |"

@@ -382,10 +382,18 @@ def test_bench_3d_smoke(shared_data, tmp_path, euroc_work):
 
 
 def test_bench_ablations_smoke(shared_data, tmp_path, euroc_work):
+    """A part of the table (--rows) first, as one of two processes splitting it would run it; then the
+    whole table with --reuse, which reads those rows back and trains the others."""
     csv = shared_data / "euroc" / "V102_groundtruth.csv"
-    result, md = run_script(
-        "bench_ablations.py", tmp_path / "b6", "--work", str(euroc_work), "--csv", str(csv)
-    )
+    data = ("--work", str(euroc_work), "--csv", str(csv))
+    part, part_md = run_script("bench_ablations.py", tmp_path / "b6", *data, "--rows", "0", "9", "--reuse")
+    assert [r["variant"] for r in part["results"]] == [0, 9]
+    assert part_md.count("\n| ") == 2  # a header rule and two rows
+    stdout = []
+    result, md = run_script("bench_ablations.py", tmp_path / "b6", *data, "--reuse", stdout=stdout)
+    for row in part["results"]:
+        assert f"{row['method']}: reused" in stdout[0]
+        assert next(r for r in result["results"] if r["variant"] == row["variant"])["ade"] == row["ade"]
     labels = [r["method"] for r in result["results"]]
     assert labels == list(result["average"])  # one scenario: one row per variant, in table order
     assert labels[0].startswith("sfm default") and labels[1:4] == ["M = N", "M = 2N", "M = 3N"]
