@@ -51,20 +51,20 @@ def _buffer_name(key: str) -> str:
     return key.replace(".", "_")
 
 
-def _raw_units(dataset_stats: dict, key: str, mode: NormalizationMode) -> tuple[Tensor, Tensor]:
-    """``(scale, shift)`` per dimension with raw ``= scale * normalized + shift``, as LeRobot's
+def _raw_units(dataset_stats: dict, key: str, mode: NormalizationMode, dim: int) -> tuple[Tensor, Tensor]:
+    """``(scale, shift)``, ``(dim,)`` each, with raw ``= scale * normalized + shift`` as LeRobot's
     normalizer maps ``key`` in ``mode``."""
-    stats = {
-        name: torch.as_tensor(value, dtype=torch.float32).flatten()
-        for name, value in dataset_stats[key].items()
-    }
+
+    def stat(name: str) -> Tensor:
+        return torch.as_tensor(dataset_stats[key][name], dtype=torch.float32).flatten()
+
     if mode is NormalizationMode.MIN_MAX:
-        span = stats["max"] - stats["min"]
-        return torch.where(span == 0, torch.tensor(1e-8), span) / 2, (stats["max"] + stats["min"]) / 2
+        span = stat("max") - stat("min")
+        return torch.where(span == 0, torch.tensor(1e-8), span) / 2, (stat("max") + stat("min")) / 2
     if mode is NormalizationMode.MEAN_STD:
-        return stats["std"] + 1e-8, stats["mean"]
+        return stat("std") + 1e-8, stat("mean")
     if mode is NormalizationMode.IDENTITY:
-        return torch.ones_like(next(iter(stats.values()))), torch.zeros_like(next(iter(stats.values())))
+        return torch.ones(dim), torch.zeros(dim)
     raise ValueError(
         f"mirror_line supports MIN_MAX, MEAN_STD and IDENTITY normalization, but '{key}' uses {mode}: "
         "set normalization_mapping for it to one of those, or train without mirror_line"
@@ -237,7 +237,8 @@ class SFMPolicy(PreTrainedPolicy):
                 mode = NormalizationMode(
                     self.config.normalization_mapping.get(feature.type.value, "IDENTITY")
                 )
-                matrix, offset = in_normalized_units(matrix, offset, *_raw_units(dataset_stats, key, mode))
+                units = _raw_units(dataset_stats, key, mode, feature.shape[0])
+                matrix, offset = in_normalized_units(matrix, offset, *units)
             self.register_buffer(f"mirror_matrix_{_buffer_name(key)}", matrix)
             self.register_buffer(f"mirror_offset_{_buffer_name(key)}", offset)
         # False until the maps are in normalized units: built from the dataset's stats or loaded
