@@ -3,6 +3,9 @@
     python scripts/bench_ablations.py --out runs/b6                        # EuRoC V1_02 stand-in, 3000 steps
     python scripts/bench_ablations.py --out runs/b6 --root path/to/3DMoTraj --sizes N 2N 3N
     python scripts/bench_ablations.py --out /tmp/b6 --smoke --work /tmp/b6_work   # seconds
+    python scripts/bench_ablations.py --out runs/b6 --rows 0 1 2 3 4 --reuse &    # two processes split
+    python scripts/bench_ablations.py --out runs/b6 --rows 5 6 7 8 9 --reuse      # the rows; then the
+    python scripts/bench_ablations.py --out runs/b6 --reuse                        # table, from them
 
 Data and protocol are B3's (``bench_3d.py``: the same ``--root`` / ``--work`` options, 8 + 12 steps,
 stride 1, best-of-20, guidance picked on ``val``, scored on ``test``); B6 may run on B2 or B3 and this
