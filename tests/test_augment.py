@@ -54,7 +54,8 @@ def test_mirror_rows_touches_only_the_chosen_rows():
 def test_pusht_mirror_is_gym_pushts_own_symmetry():
     """gym-pusht's keypoints of a block pose, reflected and reordered, are its keypoints of the
     mirrored pose; the goal T is its own mirror image."""
-    env = PushTRenderer().env
+    renderer = PushTRenderer()
+    env = renderer.env
 
     def keypoints(position, angle):
         env.block.angle, env.block.position = angle, list(position)
@@ -70,6 +71,7 @@ def test_pusht_mirror_is_gym_pushts_own_symmetry():
         assert torch.allclose(matrix @ keypoints(position, angle) + offset, expected, atol=1e-6)
     goal = keypoints((256.0, 256.0), np.pi / 4)
     assert torch.allclose(matrix @ goal + offset, goal, atol=1e-6)
+    renderer.close()
 
 
 def pusht_stats():
