@@ -402,6 +402,12 @@ def medoid(samples: Tensor) -> Tensor:
     return torch.cdist(flat, flat).pow(2).sum(-1).argmin(-1)
 
 
+def nearest(samples: Tensor, reference: Tensor) -> Tensor:
+    """``(B,)``: which of each row's ``N`` samples ``(B, N, ...)`` lies nearest its ``reference``
+    ``(B, ...)`` (least squared distance)."""
+    return (samples - reference[:, None]).flatten(2).pow(2).sum(-1).argmin(-1)
+
+
 class ResidualCorrection(nn.Module):
     """A small correction ``r(D(R), h)`` on top of the synthesis, ``(B, C, L)``.
 

@@ -212,6 +212,9 @@ def test_ema_averages_the_trained_weights_samples_with_them_and_round_trips(tmp_
         (dict(decode_readout=1.0, context_probe=1.0), "needs placement='tiling' and context_probe > 0"),
         (dict(decode_each_step=True, placement="tiling", sampler="heun"), "sampler='euler'"),
         (dict(chunk_candidates=0), "chunk_candidates must be an integer >= 1"),
+        (dict(chunk_select="best"), "chunk_select must be one of"),
+        (dict(chunk_select="coherent"), "needs chunk_candidates >= 2"),
+        (dict(chunk_select="coherent", chunk_candidates=4, n_action_steps=16), "n_action_steps < chunk_size"),
         (dict(ema_decay=1.0), "ema_decay must be in"),
         (dict(temporal_ensemble_coeff=0.01), "set n_action_steps=1"),
         (dict(observation_noise=-0.1), "observation_noise must be >= 0"),
@@ -347,6 +350,35 @@ def test_chunk_candidates_give_the_medoid_of_that_many_sampled_chunks(frame):
     torch.testing.assert_close(several.predict_action_chunk(obs, noise=noise), expected)
     assert len(several.last_events) == 4
     assert not torch.equal(each[:, 0], each[:, 1]), "the candidates differ"
+
+
+def test_coherent_selection_runs_the_candidate_nearest_the_previous_chunks_pending_steps():
+    """An episode's first chunk is the candidates' medoid; each later one is the candidate nearest
+    the steps of the chunk before it that had not run when it was sampled; reset forgets it."""
+    n, steps = 3, 4
+    obs = observation(train_batch(seed=3))
+    single = make_policy(n_action_steps=steps).eval()
+    coherent = make_policy(n_action_steps=steps, chunk_candidates=n, chunk_select="coherent").eval()
+    noises = torch.randn(3, 4 * n, 8, 8)  # one draw of candidates per chunk, consecutive rows per observation
+    rows = torch.arange(4)
+
+    def candidates(noise):  # (B, n, chunk, A): what each candidate's draw gives alone
+        return torch.stack([single.predict_action_chunk(obs, noise=noise[i::n]) for i in range(n)], 1)
+
+    first = candidates(noises[0])
+    ran = [coherent.select_action(obs, noise=noises[0])]
+    ran += [coherent.select_action(obs) for _ in range(steps - 1)]  # the queue: no new chunk sampled
+    expected_first = first[rows, medoid(first)]
+    torch.testing.assert_close(torch.stack(ran, 1), expected_first[:, :steps])
+    second = candidates(noises[1])
+    pending = expected_first[:, steps:]
+    distance = (second[:, :, : pending.shape[1]] - pending[:, None]).pow(2).sum((-1, -2))
+    expected_second = second[rows, distance.argmin(1)]
+    torch.testing.assert_close(coherent.select_action(obs, noise=noises[1]), expected_second[:, 0])
+    assert (distance.argmin(1) != medoid(second)).any(), "coherence and consensus pick differently here"
+    coherent.reset()  # a new episode: nothing to keep to, the medoid again
+    third = candidates(noises[2])
+    torch.testing.assert_close(coherent.select_action(obs, noise=noises[2]), third[rows, medoid(third)][:, 0])
 
 
 def test_decode_start_begins_each_chunk_where_the_previous_plan_has_got_to():

@@ -14,6 +14,7 @@ from lerobot_sfm.model import FLOW_OUTPUTS, check_flow_draws
 
 ACTION_FRAMES = ("relative", "displacement", "absolute")
 PLACEMENTS = ("encoder", "tiling")
+CHUNK_SELECTIONS = ("medoid", "coherent")
 
 
 @PreTrainedConfig.register_subclass("sfm")
@@ -99,6 +100,14 @@ class SFMConfig(PreTrainedConfig):
             medoid, ``lerobot_sfm.model.medoid``) is used, so the policy follows the mode its samples
             agree on and its chunk is still one composition of atoms. Costs that many flow samples
             (batched). Default 1 (the single sample).
+        chunk_select: how one of ``chunk_candidates`` sampled chunks is chosen. ``"medoid"``: the one
+            nearest the others. ``"coherent"``: the one nearest the part of the previous chunk that has
+            not run yet (its steps from ``n_action_steps`` on, against the new chunk's first steps, in
+            normalized action units), so that consecutive chunks keep to one mode instead of switching
+            between the modes of independent draws (the backward coherence of Bidirectional Decoding,
+            Liu et al., ICLR 2025); an episode's first chunk is the medoid. The previous chunk is the
+            one ``select_action`` last ran (TorchRL's ``SFMActor`` keeps no state between calls, so
+            there every chunk is the medoid). Default ``"medoid"``.
         temporal_ensemble_coeff: when set, a chunk is predicted at every step and the action is the
             weighted mean of every chunk's prediction for that step, ``w_i = exp(-coeff * i)`` with
             ``i = 0`` the oldest (LeRobot's ``ACTTemporalEnsembler``, ACT's option of the same name, whose
@@ -197,6 +206,7 @@ class SFMConfig(PreTrainedConfig):
     decode_readout: float = 0.0
     decode_each_step: bool = False
     chunk_candidates: int = 1
+    chunk_select: str = "medoid"
     temporal_ensemble_coeff: float | None = None
     time_tokens: bool = False
     context_token: bool = False
@@ -302,6 +312,17 @@ class SFMConfig(PreTrainedConfig):
             or (self.chunk_candidates < 1)
         ):
             raise ValueError(f"chunk_candidates must be an integer >= 1, got {self.chunk_candidates!r}")
+        if self.chunk_select not in CHUNK_SELECTIONS:
+            raise ValueError(f"chunk_select must be one of {CHUNK_SELECTIONS}, got {self.chunk_select!r}")
+        if self.chunk_select == "coherent" and (
+            self.chunk_candidates < 2 or self.n_action_steps == self.chunk_size
+        ):
+            raise ValueError(
+                "chunk_select='coherent' picks, among chunk_candidates > 1 sampled chunks, the one nearest "
+                "the previous chunk's steps that have not run, so it needs chunk_candidates >= 2 and "
+                f"n_action_steps < chunk_size (got chunk_candidates={self.chunk_candidates}, "
+                f"n_action_steps={self.n_action_steps}, chunk_size={self.chunk_size})"
+            )
         if self.placement not in PLACEMENTS:
             raise ValueError(
                 f"placement must be one of {PLACEMENTS}, got {self.placement!r} (a per-trajectory table "

@@ -30,7 +30,7 @@ from torch import Tensor
 from lerobot_sfm import hub
 from lerobot_sfm.augment import in_normalized_units, mirror_rows, reflection_affine
 from lerobot_sfm.library import PrimitiveLibrary, atomic_write, load_library, upload_folder
-from lerobot_sfm.model import SFMModel, SFMModelConfig, check_finite, medoid
+from lerobot_sfm.model import SFMModel, SFMModelConfig, check_finite, medoid, nearest
 from lerobot_sfm.placement import Event
 from lerobot_sfm.train import ema_decay_at, ema_update
 from lerobot_sfm.vision import ImageEncoder
@@ -193,6 +193,7 @@ class SFMPolicy(PreTrainedPolicy):
         }
         self._queues[ACTION] = deque(maxlen=self.config.n_action_steps)
         self._planned_next = None
+        self._previous_chunk = None  # the last predicted chunk (chunk_select="coherent")
         self._held_noise = None
         if self.ensemble is not None:
             self.ensemble.reset()
@@ -295,7 +296,7 @@ class SFMPolicy(PreTrainedPolicy):
         (``(B, n_obs_steps, ...)`` or, for one step, ``(B, ...)``). ``noise`` ``(B * chunk_candidates,
         M, chunk_size)`` fixes the flow's source samples (zeros: the deterministic chunk); without it
         they are drawn with ``config.sample_temperature`` times the training noise's std. With
-        ``config.chunk_candidates > 1`` the chunk is the medoid of that many samples. With
+        ``config.chunk_candidates > 1`` the chunk is one of that many samples (``chunk_select``). With
         ``config.decode_start``, the chunk's chain begins near where the previous chunk's plan has got
         to (see :meth:`select_action`). The events behind it are left in ``self.last_events``.
         """
@@ -322,14 +323,23 @@ class SFMPolicy(PreTrainedPolicy):
                 each_step=self.config.decode_each_step,
             )
             x = model.decode(events, cond if n == 1 else cond.repeat_interleave(n, dim=0))
-        if n > 1:  # the candidates' medoid: the chunk the samples agree on
+        actions = self._from_model_frame(x, batch, repeats=n)
+        if n > 1:  # one of the candidates, compared as actions (whatever frame composed them)
             rows = torch.arange(cond.shape[0], device=x.device)
-            events, x = events.unflatten(0, (-1, n)), x.unflatten(0, (-1, n))
-            # compared as actions: the displacement frame's moves summed up (the anchor is common)
-            pick = medoid(x.cumsum(-1) if self.config.action_frame == "displacement" else x)
-            events, x = events[rows, pick], x[rows, pick]
+            events, actions = events.unflatten(0, (-1, n)), actions.unflatten(0, (-1, n))
+            pick = self._pick(actions)
+            events, actions = events[rows, pick], actions[rows, pick]
         self._last_placement, self._last_events = events, None
-        return self._from_model_frame(x, batch)
+        return actions
+
+    def _pick(self, candidates: Tensor) -> Tensor:
+        """``(B,)``: which of the ``(B, n, chunk_size, A)`` candidate chunks to run (``chunk_select``)."""
+        previous = self._previous_chunk
+        if self.config.chunk_select == "medoid" or previous is None or previous.shape[0] != len(candidates):
+            return medoid(candidates)  # the chunk the samples agree on (also at an episode's first chunk)
+        # coherent: nearest the previous chunk's steps that have not run yet, step for step
+        pending = previous[:, self.config.n_action_steps :]
+        return nearest(candidates[:, :, : pending.shape[1]], pending)
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
@@ -346,6 +356,7 @@ class SFMPolicy(PreTrainedPolicy):
         n = self.config.n_action_steps
         # the plan's next action (its last when the whole chunk runs): where the next chunk starts
         self._planned_next = chunk[:, min(n, chunk.shape[1] - 1)]
+        self._previous_chunk = chunk
         if self.ensemble is not None:
             return self.ensemble.update(chunk)
         self._queues[ACTION].extend(chunk[:, :n].transpose(0, 1))
@@ -442,13 +453,14 @@ class SFMPolicy(PreTrainedPolicy):
             actions = actions.diff(dim=1, prepend=torch.zeros_like(actions[:, :1]))
         return (actions / self.frame_scale).transpose(1, 2).to(self.model.dictionary.atoms.dtype)
 
-    def _from_model_frame(self, x: Tensor, batch: dict[str, Tensor]) -> Tensor:
-        """The model's ``(B, A, T)`` to ``(B, T, A)`` normalized actions."""
+    def _from_model_frame(self, x: Tensor, batch: dict[str, Tensor], repeats: int = 1) -> Tensor:
+        """The model's ``(B * repeats, A, T)`` to ``(B * repeats, T, A)`` normalized actions, ``repeats``
+        consecutive rows for each of the batch's ``B`` observations."""
         actions = x.transpose(1, 2) * self.frame_scale
         if self.config.action_frame == "displacement":
             actions = actions.cumsum(dim=1)
         anchor = self._anchor(batch)
-        return actions if anchor is None else actions + anchor[:, None]
+        return actions if anchor is None else actions + anchor.repeat_interleave(repeats, dim=0)[:, None]
 
     # ------------------------------------------------------------------------------ checkpoints
     @classmethod
