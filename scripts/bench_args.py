@@ -1,4 +1,5 @@
-"""Command-line options that the B4 and B5 scripts share (B2, B3 and B6 share ``bench_eth_ucy``'s)."""
+"""Command-line options that the B4 and B5 scripts share (B2, B3 and B6 share ``bench_eth_ucy``'s), and the
+``--set field=value`` parser of the checkpoint diagnostics (``chunk_errors``, ``action_gaps``)."""
 
 from __future__ import annotations
 
@@ -21,6 +22,25 @@ def add_model_args(parser: argparse.ArgumentParser, batch_size: int) -> None:
         type=int,
         help="noise draws per trajectory in the flow's loss (default 1)",
     )
+
+
+def settings_parser(fields: dict[str, type]):
+    """An argparse ``type`` for ``--set a=1,b=x``: ``{"a": 1.0, "b": "x"}`` over ``fields`` (name: its
+    type), naming a field that is not one of them."""
+
+    def parse(text: str) -> dict:
+        settings = {}
+        for item in text.split(","):
+            name, sep, value = item.partition("=")
+            name = name.strip()
+            if not sep or name not in fields:
+                raise argparse.ArgumentTypeError(
+                    f"--set takes comma-separated field=value of {sorted(fields)}, got {item!r}"
+                )
+            settings[name] = fields[name](value.strip())
+        return settings
+
+    return parse
 
 
 MODEL_ARGS = ("num_atoms", "max_atom_len", "dim", "depth", "flow_draws")

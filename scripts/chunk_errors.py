@@ -37,6 +37,8 @@ import dataclasses
 import os
 from pathlib import Path
 
+from bench_args import settings_parser
+
 INFERENCE_FIELDS = {
     "sample_temperature": float,
     "decode_continuity": float,
@@ -46,18 +48,7 @@ INFERENCE_FIELDS = {
 }
 
 
-def parse_settings(text: str) -> dict:
-    """``"a=1,b=2"`` to ``{"a": 1.0, "b": 2.0}`` over :data:`INFERENCE_FIELDS`, naming a bad field."""
-    settings = {}
-    for item in text.split(","):
-        name, sep, value = item.partition("=")
-        name = name.strip()
-        if not sep or name not in INFERENCE_FIELDS:
-            raise argparse.ArgumentTypeError(
-                f"--set takes comma-separated field=value of {sorted(INFERENCE_FIELDS)}, got {item!r}"
-            )
-        settings[name] = INFERENCE_FIELDS[name](value)
-    return settings
+parse_settings = settings_parser(INFERENCE_FIELDS)
 
 
 def step_errors(pred, target, valid):

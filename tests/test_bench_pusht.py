@@ -276,3 +276,46 @@ def test_chunk_errors_score_the_context_read_out_of_a_probed_checkpoint(
     for column in read:
         if column != "chunk":
             assert read[column] == pytest.approx(held[column], rel=1e-5), column
+
+
+@pytest.mark.slow
+def test_action_gaps_measure_how_hard_the_policy_drives_the_agent(sfm_checkpoint, pusht_dataset):
+    """scripts/action_gaps.py: the demonstrations' row by hand, the policy's rows from real rollouts."""
+    import math
+
+    import numpy as np
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    gaps = script("action_gaps")
+    argv = ["--policy-path", str(sfm_checkpoint), "--root", str(pusht_dataset), "--repo-id", REPO_ID]
+    rows = gaps.main(
+        [
+            *argv,
+            "--episodes",
+            "1",
+            "--episode-length",
+            "9",
+            "--set",
+            "chunk_candidates=2,chunk_select=coherent",
+        ]
+    )
+    assert [r["actions"] for r in rows] == [
+        "demonstrations",
+        "policy (checkpoint's settings)",
+        "policy (chunk_candidates=2, chunk_select=coherent)",
+    ]
+    ds = LeRobotDataset(REPO_ID, root=pusht_dataset)
+    frames = ds.hf_dataset.with_format("numpy")
+    ahead = np.linalg.norm(np.stack(frames["action"]) - np.stack(frames["observation.state"]), axis=1)
+    assert math.isclose(rows[0]["ahead"]["mean"], float(ahead.mean()), rel_tol=1e-6)
+    assert rows[0]["new_chunk"] is None
+    assert rows[0]["ahead"]["count"] == len(ds)
+    for row in rows[1:]:
+        for part in ("ahead", "within", "new_chunk"):
+            assert all(np.isfinite(v) and v >= 0 for v in row[part].values()), (row["actions"], part)
+        assert row["ahead"]["p90"] >= row["ahead"]["median"]
+        # 9 steps of 4-action chunks: 9 actions, 8 moves, of which new chunks' at steps 4 and 8
+        counts = [row[part]["count"] for part in ("ahead", "within", "new_chunk")]
+        assert counts == [9, 6, 2], (row["actions"], counts)
+    with pytest.raises(SystemExit):
+        gaps.main([*argv, "--set", "guidance=2"])  # built into the model when loaded: not a --set field
