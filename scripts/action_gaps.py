@@ -4,7 +4,8 @@
         --root data/pusht_sfm --episodes 5 --set chunk_candidates=8,chunk_select=coherent
 
 PushT's action is the target the agent is pulled towards, so ``|action - agent position|`` is how
-hard the agent is driven, and ``|a_t - a_{t-1}|`` how far the target moves in one step. Printed in
+hard the agent is driven, ``|a_t - a_{t-1}|`` how far the target moves in one step, and the T's move
+(its 8 keypoints' mean displacement, ``observation.environment_state``) how much it pushes. Printed in
 the workspace's pixels (of 512), as mean / median / 90th percentile, for the demonstrations of a
 LeRobotDataset (local root or Hub id) and for the policy rolled out in gym-pusht
 (``obs_type=environment_state_agent_pos``, episodes seeded ``--seed + i``), once with the
@@ -52,14 +53,14 @@ def spread(values) -> dict:
 
 
 def demonstration_gaps(repo_id: str, root: Path | None) -> dict:
-    """The demonstrations' ``|action - state|`` and ``|a_t - a_{t-1}|`` (within episodes), pixels."""
+    """The demonstrations' ``|action - state|``, ``|a_t - a_{t-1}|`` and the T's move (within episodes), pixels."""
     import numpy as np
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     ds = LeRobotDataset(repo_id, root=root)
-    columns = ds.hf_dataset.select_columns(["action", "observation.state", "episode_index"])
-    action = np.asarray(columns["action"], dtype=float)
-    state = np.asarray(columns["observation.state"], dtype=float)
+    keys = ["action", "observation.state", "observation.environment_state", "episode_index"]
+    columns = ds.hf_dataset.select_columns(keys)
+    action, state, keypoints = (np.asarray(columns[k], dtype=float) for k in keys[:3])
     episode = np.asarray(columns["episode_index"])
     same_episode = episode[1:] == episode[:-1]
     moves = np.linalg.norm(np.diff(action, axis=0), axis=1)[same_episode]
@@ -67,7 +68,16 @@ def demonstration_gaps(repo_id: str, root: Path | None) -> dict:
         "ahead": spread(np.linalg.norm(action - state, axis=1)),
         "within": spread(moves),
         "new_chunk": None,
+        "block": spread(block_moves(keypoints[:-1], keypoints[1:])[same_episode]),
     }
+
+
+def block_moves(before, after):
+    """``(N,)``: the T's move, its keypoints' mean displacement, between ``(N, 16)`` keypoint rows."""
+    import numpy as np
+
+    before, after = (np.asarray(k, dtype=float).reshape(len(k), -1, 2) for k in (before, after))
+    return np.linalg.norm(after - before, axis=-1).mean(-1)
 
 
 def rollout_gaps(policy, pre, post, episodes: int, seed: int, episode_length: int) -> dict:
@@ -81,7 +91,7 @@ def rollout_gaps(policy, pre, post, episodes: int, seed: int, episode_length: in
         "gym_pusht/PushT-v0", obs_type="environment_state_agent_pos", max_episode_steps=episode_length
     )
     every = policy.config.n_action_steps
-    ahead, within, new_chunk = [], [], []
+    ahead, within, new_chunk, block = [], [], [], []
     try:
         for i in range(episodes):
             obs, _ = env.reset(seed=seed + i)
@@ -100,12 +110,27 @@ def rollout_gaps(policy, pre, post, episodes: int, seed: int, episode_length: in
                 if previous is not None:
                     (new_chunk if t % every == 0 else within).append(float(np.linalg.norm(action - previous)))
                 previous = action
+                keypoints = obs["environment_state"]
                 obs, _, terminated, truncated, _ = env.step(action)
+                block.append(float(block_moves([keypoints], [obs["environment_state"]])[0]))
                 if terminated or truncated:
                     break
     finally:
         env.close()
-    return {"ahead": spread(ahead), "within": spread(within), "new_chunk": spread(new_chunk)}
+    return {
+        "ahead": spread(ahead),
+        "within": spread(within),
+        "new_chunk": spread(new_chunk),
+        "block": spread(block),
+    }
+
+
+COLUMNS = {
+    "ahead": "action - agent (px)",
+    "within": "target's move inside a chunk (px)",
+    "new_chunk": "target's move where a chunk starts (px)",
+    "block": "T's move (px)",
+}
 
 
 def table(rows: list[dict]) -> str:
@@ -113,13 +138,10 @@ def table(rows: list[dict]) -> str:
         return "-" if s is None else f"{s['mean']:.1f} / {s['median']:.1f} / {s['p90']:.1f}"
 
     lines = [
-        "| actions | action - agent (px) | step to step, inside a chunk (px) | step to step, new chunk (px) |",
-        "|---|---|---|---|",
+        "| actions | " + " | ".join(COLUMNS.values()) + " |",
+        "|---|" + "---|" * len(COLUMNS),
     ]
-    lines += [
-        f"| {r['actions']} | {cell(r['ahead'])} | {cell(r['within'])} | {cell(r['new_chunk'])} |"
-        for r in rows
-    ]
+    lines += ["| " + " | ".join([r["actions"], *(cell(r[k]) for k in COLUMNS)]) + " |" for r in rows]
     return "\n".join(lines) + "\n(mean / median / 90th percentile)"
 
 

@@ -309,13 +309,17 @@ def test_action_gaps_measure_how_hard_the_policy_drives_the_agent(sfm_checkpoint
     ahead = np.linalg.norm(np.stack(frames["action"]) - np.stack(frames["observation.state"]), axis=1)
     assert math.isclose(rows[0]["ahead"]["mean"], float(ahead.mean()), rel_tol=1e-6)
     assert rows[0]["new_chunk"] is None
+    keypoints = np.stack(frames["observation.environment_state"]).reshape(len(ds), 8, 2)
+    same = np.asarray(frames["episode_index"][1:]) == np.asarray(frames["episode_index"][:-1])
+    block = np.linalg.norm(keypoints[1:] - keypoints[:-1], axis=-1).mean(-1)[same]
+    assert math.isclose(rows[0]["block"]["mean"], float(block.mean()), rel_tol=1e-6)
     assert rows[0]["ahead"]["count"] == len(ds)
     for row in rows[1:]:
-        for part in ("ahead", "within", "new_chunk"):
+        for part in ("ahead", "within", "new_chunk", "block"):
             assert all(np.isfinite(v) and v >= 0 for v in row[part].values()), (row["actions"], part)
         assert row["ahead"]["p90"] >= row["ahead"]["median"]
         # 9 steps of 4-action chunks: 9 actions, 8 moves, of which new chunks' at steps 4 and 8
-        counts = [row[part]["count"] for part in ("ahead", "within", "new_chunk")]
-        assert counts == [9, 6, 2], (row["actions"], counts)
+        counts = [row[part]["count"] for part in ("ahead", "within", "new_chunk", "block")]
+        assert counts == [9, 6, 2, 9], (row["actions"], counts)
     with pytest.raises(SystemExit):
         gaps.main([*argv, "--set", "guidance=2"])  # built into the model when loaded: not a --set field
