@@ -95,6 +95,10 @@ gathered = [torch.zeros_like(atoms) for _ in range(2)]
 dist.all_gather(gathered, atoms)
 if rank == 0:
     print("SAME" if torch.equal(gathered[0], gathered[1]) else "DIFFERENT", flush=True)
+# DDP's reducer goes before the process group, and both ranks leave together: destroying the group
+# under a live reducer, or while the other rank is still in a collective, can abort in gloo's teardown
+del ddp
+dist.barrier()
 dist.destroy_process_group()
 """
 
