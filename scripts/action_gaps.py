@@ -10,9 +10,10 @@ the workspace's pixels (of 512), as mean / median / 90th percentile, for the dem
 LeRobotDataset (local root or Hub id) and for the policy rolled out in gym-pusht
 (``obs_type=environment_state_agent_pos``, episodes seeded ``--seed + i``), once with the
 checkpoint's inference settings and once per ``--set`` (comma-separated ``field=value`` of the
-``SFMConfig`` fields the policy reads at every chunk, :data:`INFERENCE_FIELDS`). The policy's step-to-step moves are split into those inside a
-chunk and those where a new chunk starts (every ``n_action_steps`` steps): a chunk that begins far
-from where the previous one was heading shows up in the second.
+``SFMConfig`` fields the policy reads at every chunk, :data:`INFERENCE_FIELDS`). The policy's
+step-to-step moves are split into those inside a chunk and those where a new chunk starts (every
+``n_action_steps`` steps): a chunk that begins far from where the previous one was heading shows
+up in the second.
 """
 
 from __future__ import annotations
@@ -53,12 +54,19 @@ def spread(values) -> dict:
 
 
 def demonstration_gaps(repo_id: str, root: Path | None) -> dict:
-    """The demonstrations' ``|action - state|``, ``|a_t - a_{t-1}|`` and the T's move (within episodes), pixels."""
+    """The demonstrations' ``|action - state|``, ``|a_t - a_{t-1}|`` and the T's move (within
+    episodes), pixels."""
     import numpy as np
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     ds = LeRobotDataset(repo_id, root=root)
     keys = ["action", "observation.state", "observation.environment_state", "episode_index"]
+    missing = [k for k in keys if k not in ds.features]
+    if missing:
+        raise SystemExit(
+            f"{repo_id} lacks {missing}: this diagnostic reads PushT's state, keypoints and actions "
+            "(convert the PushT zarr with scripts/convert_pusht.py, or pass --root to such a dataset)"
+        )
     columns = ds.hf_dataset.select_columns(keys)
     action, state, keypoints = (np.asarray(columns[k], dtype=float) for k in keys[:3])
     episode = np.asarray(columns["episode_index"])
@@ -81,7 +89,7 @@ def block_moves(before, after):
 
 
 def rollout_gaps(policy, pre, post, episodes: int, seed: int, episode_length: int) -> dict:
-    """The policy's ``|action - agent position|`` and target moves in gym-pusht, pixels."""
+    """The policy's ``|action - agent position|``, target moves and the T's move in gym-pusht, pixels."""
     import gym_pusht  # noqa: F401  (registers the environment)
     import gymnasium as gym
     import numpy as np

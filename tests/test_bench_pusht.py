@@ -323,3 +323,10 @@ def test_action_gaps_measure_how_hard_the_policy_drives_the_agent(sfm_checkpoint
         assert counts == [9, 6, 2, 9], (row["actions"], counts)
     with pytest.raises(SystemExit):
         gaps.main([*argv, "--set", "guidance=2"])  # built into the model when loaded: not a --set field
+
+
+@pytest.mark.slow
+def test_action_gaps_name_what_a_dataset_without_keypoints_lacks(pusht_pixels_dataset):
+    gaps = script("action_gaps")
+    with pytest.raises(SystemExit, match=r"lacks \['observation.environment_state'\].*convert_pusht.py"):
+        gaps.demonstration_gaps(REPO_ID, pusht_pixels_dataset)
