@@ -395,14 +395,14 @@ def test_decode_start_begins_each_chunk_where_the_previous_plan_has_got_to():
 
     policy.select_action(obs)
     assert first_atoms() == nearest(torch.zeros(4, 2)), "an episode's first chunk: the current state"
-    planned = policy._planned_next.clone()
+    planned = policy._previous_chunk[:, 4].clone()  # the plan's action after the 4 that run
     for _ in range(4):  # n_action_steps = 4: the fifth call predicts the next chunk
         policy.select_action(obs)
     anchor = obs["observation.state"]  # relative frame: the chunk is composed around the state
     assert first_atoms() == nearest((planned - anchor) / policy.frame_scale)
     assert first_atoms() != nearest(torch.zeros(4, 2)), "the plan, not the state, decided"
     policy.reset()
-    assert policy._planned_next is None, "a new episode starts from its state again"
+    assert policy._previous_chunk is None, "a new episode starts from its state again"
 
 
 def test_decode_each_step_reaches_the_sampler():

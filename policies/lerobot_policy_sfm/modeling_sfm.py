@@ -146,7 +146,7 @@ class SFMPolicy(PreTrainedPolicy):
             self._init_from_library(config.init_library)
         self._last_placement: Tensor | None = None
         self._last_events: list[list[Event]] | None = None
-        self._planned_next: Tensor | None = None  # (B, A): where the last chunk's plan has got to
+        self._previous_chunk: Tensor | None = None  # (B, chunk_size, A): the chunk select_action last ran
         self._held_noise: Tensor | None = None  # the episode's source noise (hold_noise)
         coeff = config.temporal_ensemble_coeff  # LeRobot's own ACT ensembler: the same option, the same math
         self.ensemble = None if coeff is None else ACTTemporalEnsembler(coeff, config.chunk_size)
@@ -192,8 +192,7 @@ class SFMPolicy(PreTrainedPolicy):
             k: deque(maxlen=self.config.n_obs_steps) for k in (*self.state_keys, *self.image_keys)
         }
         self._queues[ACTION] = deque(maxlen=self.config.n_action_steps)
-        self._planned_next = None
-        self._previous_chunk = None  # the last predicted chunk (chunk_select="coherent")
+        self._previous_chunk = None
         self._held_noise = None
         if self.ensemble is not None:
             self.ensemble.reset()
@@ -354,9 +353,7 @@ class SFMPolicy(PreTrainedPolicy):
             return self._queues[ACTION].popleft()
         chunk = self.predict_action_chunk(batch, noise=noise)
         n = self.config.n_action_steps
-        # the plan's next action (its last when the whole chunk runs): where the next chunk starts
-        self._planned_next = chunk[:, min(n, chunk.shape[1] - 1)]
-        self._previous_chunk = chunk
+        self._previous_chunk = chunk  # where the next chunk starts (decode_start), or keeps to (coherent)
         if self.ensemble is not None:
             return self.ensemble.update(chunk)
         self._queues[ACTION].extend(chunk[:, :n].transpose(0, 1))
@@ -434,7 +431,11 @@ class SFMPolicy(PreTrainedPolicy):
         if not self.config.decode_start:
             return None
         anchor = self._anchor(batch)
-        reference = self._planned_next
+        previous = self._previous_chunk
+        # the plan's next action (its last when the whole chunk runs)
+        reference = (
+            None if previous is None else previous[:, min(self.config.n_action_steps, previous.shape[1] - 1)]
+        )
         if reference is None or reference.shape[0] != rows:
             reference = anchor  # nothing planned for this batch: begin where the state is
         if reference is None:
