@@ -10,7 +10,7 @@ the workspace's pixels (of 512), as mean / median / 90th percentile, for the dem
 LeRobotDataset (local root or Hub id) and for the policy rolled out in gym-pusht
 (``obs_type=environment_state_agent_pos``, episodes seeded ``--seed + i``), once with the
 checkpoint's inference settings and once per ``--set`` (comma-separated ``field=value`` of the
-``SFMConfig`` fields the policy reads at every chunk, :data:`INFERENCE_FIELDS`). The policy's
+``SFMConfig`` fields the policy reads at every chunk, ``bench_args.INFERENCE_FIELDS``). The policy's
 step-to-step moves are split into those inside a chunk and those where a new chunk starts (every
 ``n_action_steps`` steps): a chunk that begins far from where the previous one was heading shows
 up in the second.
@@ -23,19 +23,7 @@ import dataclasses
 import os
 from pathlib import Path
 
-from bench_args import settings_parser
-
-INFERENCE_FIELDS = {
-    "sample_temperature": float,
-    "chunk_candidates": int,
-    "chunk_select": str,
-    "decode_start": float,
-    "decode_continuity": float,
-    "n_action_steps": int,
-}
-
-
-parse_settings = settings_parser(INFERENCE_FIELDS)
+from bench_args import parse_settings
 
 
 def spread(values) -> dict:
@@ -175,7 +163,6 @@ def main(argv: list[str] | None = None) -> list[dict]:
         policy, pre, post = load_sfm(args.policy_path, "cpu")
         if settings:
             policy.config = dataclasses.replace(policy.config, **settings)  # checked as a config is
-            policy.reset()  # the action queue's length follows n_action_steps
         gaps = rollout_gaps(policy, pre, post, args.episodes, args.seed, args.episode_length)
         label = ", ".join(f"{k}={v}" for k, v in settings.items()) or "checkpoint's settings"
         rows.append({"actions": f"policy ({label})", **gaps})

@@ -24,23 +24,32 @@ def add_model_args(parser: argparse.ArgumentParser, batch_size: int) -> None:
     )
 
 
-def settings_parser(fields: dict[str, type]):
-    """An argparse ``type`` for ``--set a=1,b=x``: ``{"a": 1.0, "b": "x"}`` over ``fields`` (name: its
-    type), naming a field that is not one of them."""
+# The SFMConfig fields SFMPolicy reads each time it samples a chunk, so that a loaded policy's config
+# can change them; guidance, sample_steps and the sizes are built into the model when it is made, and
+# n_action_steps sets the action queue's length, so none of those is here.
+INFERENCE_FIELDS = {
+    "sample_temperature": float,
+    "chunk_candidates": int,
+    "chunk_select": str,
+    "decode_start": float,
+    "decode_continuity": float,
+    "decode_readout": float,
+}
 
-    def parse(text: str) -> dict:
-        settings = {}
-        for item in text.split(","):
-            name, sep, value = item.partition("=")
-            name = name.strip()
-            if not sep or name not in fields:
-                raise argparse.ArgumentTypeError(
-                    f"--set takes comma-separated field=value of {sorted(fields)}, got {item!r}"
-                )
-            settings[name] = fields[name](value.strip())
-        return settings
 
-    return parse
+def parse_settings(text: str) -> dict:
+    """An argparse ``type`` for ``--set a=1,b=x``: ``{"a": 1.0, "b": "x"}`` over :data:`INFERENCE_FIELDS`,
+    naming a field that is not one of them."""
+    settings = {}
+    for item in text.split(","):
+        name, sep, value = item.partition("=")
+        name = name.strip()
+        if not sep or name not in INFERENCE_FIELDS:
+            raise argparse.ArgumentTypeError(
+                f"--set takes comma-separated field=value of {sorted(INFERENCE_FIELDS)}, got {item!r}"
+            )
+        settings[name] = INFERENCE_FIELDS[name](value.strip())
+    return settings
 
 
 MODEL_ARGS = ("num_atoms", "max_atom_len", "dim", "depth", "flow_draws")

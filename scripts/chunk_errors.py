@@ -14,9 +14,10 @@ before the policy replans), over the whole chunk, and at step 0, of:
 - the dictionary's own composition of the demonstrated chunk (its placement inferred from the
   chunk itself): how well the atoms can say it;
 - the policy's sampled chunks, once with the checkpoint's inference settings and once per ``--set``
-  (comma-separated ``field=value`` of ``sample_temperature``, ``decode_continuity``,
-  ``decode_start``, ``decode_readout``, ``chunk_candidates``). Each chunk is an episode's first (no
-  earlier plan);
+  (comma-separated ``field=value`` of ``bench_args.INFERENCE_FIELDS``: the source noise's
+  temperature, the decoding's pricings, how many chunks are sampled and which is kept). Each chunk
+  is an episode's first (no earlier plan: ``decode_start`` prices the current state, and
+  ``chunk_select=coherent`` keeps the medoid);
 - with ``context_probe``, the read-out's own chunk (a linear map of the context features): what the
   context encoder has learnt of the chunk, which the flow may or may not use;
 - the same sampling (the checkpoint's settings) from another frame's observation, and from none
@@ -37,18 +38,7 @@ import dataclasses
 import os
 from pathlib import Path
 
-from bench_args import settings_parser
-
-INFERENCE_FIELDS = {
-    "sample_temperature": float,
-    "decode_continuity": float,
-    "decode_start": float,
-    "decode_readout": float,
-    "chunk_candidates": int,
-}
-
-
-parse_settings = settings_parser(INFERENCE_FIELDS)
+from bench_args import parse_settings
 
 
 def step_errors(pred, target, valid):
