@@ -158,6 +158,7 @@ class Forecaster:
         seed: int = 0,
         progress: bool = True,
         rotate: bool = False,
+        speed_range: tuple[float, float] | None = None,
     ) -> list[dict[str, float]]:
         """Fit the dictionary and the flow jointly on physical windows ``(N, C, T_obs + T_pred)``.
 
@@ -165,10 +166,17 @@ class Forecaster:
         ``rotate`` turns every training window by a random angle in the plane of its first two
         coordinates (the ground plane of pedestrians or a flight): headings are arbitrary, so
         this multiplies the data without inventing motion. The dictionary is seeded unrotated.
+        ``speed_range`` ``(low, high)`` scales every training window's motion about its anchor by a
+        factor drawn log-uniformly from it: the same path walked faster or slower, for test scenes
+        whose walkers are faster or slower than the training scenes' (B2 prints each split's mean
+        step). Both augmentations draw from their own streams, so the
+        windows of every batch are those of a run without them.
         """
         self._check(windows, self.obs_len + self.pred_len, "training windows")
         if rotate and self.config.channels < 2:
             raise ValueError(f"rotate needs at least 2 coordinates (a plane), got {self.config.channels}")
+        if speed_range is not None and not 0 < speed_range[0] <= speed_range[1]:
+            raise ValueError(f"speed_range must be (low, high) with 0 < low <= high, got {tuple(speed_range)}")
         torch.manual_seed(seed)
         if self.scale is None:
             self.scale = frame_scale(windows, self.anchor_index, self.frame)
@@ -177,13 +185,20 @@ class Forecaster:
             self.model.dictionary.init_from_segments(y, valid, generator=torch.Generator().manual_seed(seed))
         gen = torch.Generator().manual_seed(seed + 1)
         turns = torch.Generator().manual_seed(seed + 2)  # its own stream: same batches as without rotate
+        speeds = torch.Generator().manual_seed(seed + 3)  # likewise
+        log_speeds = None if speed_range is None else [math.log(v) for v in speed_range]
 
         def loss_fn(step: int):
             idx = torch.randint(len(y), (batch_size,), generator=gen)
-            if not rotate:
+            if not rotate and log_speeds is None:
                 return self.model.loss(y[idx], valid[idx], cond[idx])
-            y_turned = rotate_plane(y[idx], torch.rand(batch_size, generator=turns) * 2 * math.pi)
-            return self.model.loss(y_turned, valid[idx], self.context(y_turned[..., : self.obs_len]))
+            y_aug = y[idx]
+            if rotate:
+                y_aug = rotate_plane(y_aug, torch.rand(batch_size, generator=turns) * 2 * math.pi)
+            if log_speeds is not None:  # both frames are linear in the motion about the anchor
+                lo, hi = log_speeds
+                y_aug = y_aug * (lo + (hi - lo) * torch.rand(batch_size, generator=speeds)).exp()[:, None, None]
+            return self.model.loss(y_aug, valid[idx], self.context(y_aug[..., : self.obs_len]))
 
         return fit(self.model, loss_fn, steps, lr=lr, progress=progress, desc=self.method)
 

@@ -80,6 +80,15 @@ def add_common_args(p: argparse.ArgumentParser, default_steps: int = 3000) -> No
         help="sfm and dense train on windows turned by random angles in the x-y plane (augmentation)",
     )
     p.add_argument(
+        "--speed-range",
+        type=float,
+        nargs=2,
+        default=None,
+        metavar=("LOW", "HIGH"),
+        help="sfm and dense train on windows whose motion is scaled by a factor drawn log-uniformly from "
+        "[LOW, HIGH] (augmentation: the same paths walked faster or slower); default: none",
+    )
+    p.add_argument(
         "--guidance", type=float, nargs="+", default=[1.0, 1.5], help="guidance scales, one picked on val"
     )
     p.add_argument(
@@ -141,6 +150,8 @@ def settings(args: argparse.Namespace) -> dict:
     cfg = {"steps": steps, "batch_size": batch, "lr": args.lr, "frame": args.frame, "net": net, "sfm": sfm}
     if args.rotate:  # only when asked, as above
         cfg["rotate"] = True
+    if args.speed_range is not None:  # as above
+        cfg["speed_range"] = list(args.speed_range)
     return cfg
 
 
@@ -150,6 +161,11 @@ def subsample(windows: Tensor, limit: int | None) -> Tensor:
     if limit is None or len(windows) <= limit:
         return windows
     return windows[torch.linspace(0, len(windows) - 1, limit).round().long()]
+
+
+def mean_step(windows: Tensor) -> float:
+    """Mean distance between consecutive frames over every window: the walkers' speed per frame."""
+    return float(windows.diff(dim=-1).norm(dim=1).mean())
 
 
 # --------------------------------------------------------------------------------------------- methods
@@ -337,6 +353,7 @@ def evaluate_method(
                 args.seed,
                 progress=progress,
                 rotate=cfg.get("rotate", False),
+                speed_range=cfg.get("speed_range"),
             )
             fitted = {
                 "train_s": time.perf_counter() - start,
@@ -486,13 +503,15 @@ def main(argv: list[str] | None = None) -> int:
         test, _ = eth_ucy_windows(scene, "test", args.root, OBS, PRED, social_gan=args.social_gan)
         test = subsample(test, limit)
         val = subsample(val, limit or args.val_windows)
+        speed = {"train": mean_step(train), "test": mean_step(test)}
         print(
-            f"[{scene}] train {len(train)}, val {len(val)} (for guidance), test {len(test)} windows",
+            f"[{scene}] train {len(train)}, val {len(val)} (for guidance), test {len(test)} windows; "
+            f"mean step {speed['train']:.3f} m (train), {speed['test']:.3f} m (test)",
             flush=True,
         )
         for method in args.methods:
             row = run_method(method, train, val, test, OBS, args, cfg, label=method, group=scene)
-            row.update(scene=scene, train_windows=len(train))
+            row.update(scene=scene, train_windows=len(train), mean_step_m=speed)
             rows.append(row)
             print(f"[{scene}] {method}: minADE {row['ade']:.3f} m, minFDE {row['fde']:.3f} m", flush=True)
 

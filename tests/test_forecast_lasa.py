@@ -76,25 +76,40 @@ def test_bad_windows_raise_value_errors(lasa_windows):
         f.predict(train[:2, :, :8])
 
 
-def test_rotation_augmentation_trains_on_turned_windows_with_their_own_context(lasa_windows, monkeypatch):
+@pytest.mark.parametrize(
+    "augment", [dict(rotate=True), dict(speed_range=(0.5, 2.0)), dict(rotate=True, speed_range=(0.5, 2.0))]
+)
+def test_augmentations_train_on_transformed_windows_with_their_own_context(lasa_windows, monkeypatch, augment):
     train, _ = lasa_windows
 
-    def training_batches(rotate: bool) -> list[tuple]:
+    def training_batches(**options) -> list[tuple]:
         f = Forecaster(2, 8, 12, num_atoms=8, max_atom_len=4, dim=16, depth=1)
         batches, loss = [], f.model.loss
         monkeypatch.setattr(f.model, "loss", lambda y, v, c: batches.append((y, c)) or loss(y, v, c))
-        f.fit(train, steps=2, batch_size=8, progress=False, rotate=rotate)
+        f.fit(train, steps=2, batch_size=8, progress=False, **options)
         return batches
 
-    seen = {rotate: training_batches(rotate) for rotate in (False, True)}
-    for (y, _), (y_turned, c_turned) in zip(seen[False], seen[True], strict=True):
-        # the same windows (same draws), each turned: step lengths kept, headings changed
-        torch.testing.assert_close(y_turned.norm(dim=1), y.norm(dim=1))
-        assert not torch.allclose(y_turned, y)
-        prefix = y_turned[..., :8] * (torch.arange(8) > 0)  # displacement step 0 has no predecessor
-        torch.testing.assert_close(c_turned, prefix.flatten(1))  # the context is the turned prefix
+    low, high = augment.get("speed_range", (1.0, 1.0))
+    for (y, _), (y_aug, c_aug) in zip(training_batches(), training_batches(**augment), strict=True):
+        # the same windows (same draws), each scaled by one factor in [low, high] and/or turned
+        moving = y.norm(dim=1) > 1e-4  # (B, T) steps with a direction
+        ratio = torch.where(moving, y_aug.norm(dim=1) / y.norm(dim=1).clamp(min=1e-4), torch.nan)
+        factor = ratio.nanmean(1)
+        torch.testing.assert_close(ratio[moving], factor[:, None].expand_as(ratio)[moving])
+        assert bool(((factor >= low * 0.999) & (factor <= high * 1.001)).all())
+        if "speed_range" in augment:
+            assert float(factor.max() - factor.min()) > 0.05  # the factors differ between windows
+        unscaled = y_aug / factor[:, None, None]
+        if augment.get("rotate"):
+            assert not torch.allclose(unscaled, y, atol=1e-4)
+        else:
+            torch.testing.assert_close(unscaled, y)
+        prefix = y_aug[..., :8] * (torch.arange(8) > 0)  # displacement step 0 has no predecessor
+        torch.testing.assert_close(c_aug, prefix.flatten(1))  # the context is the transformed prefix
     with pytest.raises(ValueError, match="at least 2 coordinates"):
         Forecaster(1, 8, 12).fit(train[:, :1], steps=1, rotate=True)
+    with pytest.raises(ValueError, match="0 < low <= high"):
+        Forecaster(2, 8, 12).fit(train, steps=1, speed_range=(2.0, 0.5))
 
 
 @pytest.mark.parametrize("method", ["sfm", "dense"])
