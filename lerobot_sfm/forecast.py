@@ -176,7 +176,9 @@ class Forecaster:
         if rotate and self.config.channels < 2:
             raise ValueError(f"rotate needs at least 2 coordinates (a plane), got {self.config.channels}")
         if speed_range is not None and not 0 < speed_range[0] <= speed_range[1]:
-            raise ValueError(f"speed_range must be (low, high) with 0 < low <= high, got {tuple(speed_range)}")
+            raise ValueError(
+                f"speed_range must be (low, high) with 0 < low <= high, got {tuple(speed_range)}"
+            )
         torch.manual_seed(seed)
         if self.scale is None:
             self.scale = frame_scale(windows, self.anchor_index, self.frame)
@@ -197,7 +199,8 @@ class Forecaster:
                 y_aug = rotate_plane(y_aug, torch.rand(batch_size, generator=turns) * 2 * math.pi)
             if log_speeds is not None:  # both frames are linear in the motion about the anchor
                 lo, hi = log_speeds
-                y_aug = y_aug * (lo + (hi - lo) * torch.rand(batch_size, generator=speeds)).exp()[:, None, None]
+                factor = (lo + (hi - lo) * torch.rand(batch_size, generator=speeds)).exp()
+                y_aug = y_aug * factor[:, None, None]
             return self.model.loss(y_aug, valid[idx], self.context(y_aug[..., : self.obs_len]))
 
         return fit(self.model, loss_fn, steps, lr=lr, progress=progress, desc=self.method)

@@ -79,7 +79,9 @@ def test_bad_windows_raise_value_errors(lasa_windows):
 @pytest.mark.parametrize(
     "augment", [dict(rotate=True), dict(speed_range=(0.5, 2.0)), dict(rotate=True, speed_range=(0.5, 2.0))]
 )
-def test_augmentations_train_on_transformed_windows_with_their_own_context(lasa_windows, monkeypatch, augment):
+def test_augmentations_train_on_transformed_windows_with_their_own_context(
+    lasa_windows, monkeypatch, augment
+):
     train, _ = lasa_windows
 
     def training_batches(**options) -> list[tuple]:
