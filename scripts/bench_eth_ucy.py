@@ -36,7 +36,7 @@ from torch import Tensor
 from tqdm.auto import tqdm
 
 from lerobot_sfm.forecast import Forecaster, constant_velocity
-from lerobot_sfm.metrics import fde_ade_ratio, min_ade, min_fde
+from lerobot_sfm.metrics import distinct_samples, fde_ade_ratio, min_ade, min_fde
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -194,8 +194,9 @@ def best_of(
     desc: str = "eval",
     temperature: float = 1.0,
     pool: int | None = None,
-) -> tuple[Tensor, Tensor]:
-    """Per-window minADE and minFDE ``(W,)`` over ``samples`` forecasts; ``None`` is constant velocity.
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Per-window minADE, minFDE and distinct forecasts ``(W,)`` of ``samples`` (:func:`distinct_samples`);
+    ``None`` is constant velocity.
 
     Sampling runs ``chunk`` windows at a time so that UNIV's 24334 windows x 20 samples fit; the
     seed is set once, so the numbers depend on (seed, chunk), not on anything run before.
@@ -203,16 +204,17 @@ def best_of(
     observed, future = windows[..., :obs], windows[..., obs:]
     if forecaster is None:
         cv = constant_velocity(observed, future.shape[-1])[:, None]
-        return min_ade(cv, future), min_fde(cv, future)
+        return min_ade(cv, future), min_fde(cv, future), torch.ones(len(cv), dtype=torch.long)
     torch.manual_seed(seed)
-    ades, fdes = [], []
+    ades, fdes, distinct = [], [], []
     for i in tqdm(range(0, len(windows), chunk), desc=desc, disable=not progress, dynamic_ncols=True):
         s = forecaster.predict(
             observed[i : i + chunk], samples, guidance=guidance, temperature=temperature, pool=pool
         )
         ades.append(min_ade(s, future[i : i + chunk]))
         fdes.append(min_fde(s, future[i : i + chunk]))
-    return torch.cat(ades), torch.cat(fdes)
+        distinct.append(distinct_samples(s))
+    return torch.cat(ades), torch.cat(fdes), torch.cat(distinct)
 
 
 def run_method(
@@ -336,7 +338,7 @@ def evaluate_method(
     row: dict = {"method": label, "test_windows": len(test)}
     if method == "constant velocity":
         start = time.perf_counter()
-        a, f = best_of(None, test, obs, 1, args.eval_batch, args.seed)
+        a, f, n = best_of(None, test, obs, 1, args.eval_batch, args.seed)
         row.update(train_s=0.0, eval_s=time.perf_counter() - start, guidance=None, samples=1)
     else:
         forecaster, fitted = load_fitted(saved_model) if args.reuse else (None, {})
@@ -393,7 +395,7 @@ def evaluate_method(
         else:
             guidance, temperature = grid[0]
         start = time.perf_counter()
-        a, f = best_of(
+        a, f, n = best_of(
             forecaster,
             test,
             obs,
@@ -413,7 +415,7 @@ def evaluate_method(
             samples=args.samples,
             pool=args.pool,
         )
-    row.update(ade=float(a.mean()), fde=float(f.mean()))
+    row.update(ade=float(a.mean()), fde=float(f.mean()), distinct=float(n.double().mean()))
     row["fde_ade"] = fde_ade_ratio(row["fde"], row["ade"])
     return row
 

@@ -244,6 +244,9 @@ def test_bench_eth_ucy_smoke(shared_data, tmp_path):
     scenes = ["eth", "hotel", "univ", "zara1", "zara2"]
     assert {(r["scene"], r["method"]) for r in result["results"]} == {(s, m) for s in scenes for m in METHODS}
     assert all(r["test_windows"] == 4 for r in result["results"])
+    for r in result["results"]:  # distinct forecasts per window: 1 for constant velocity, at most K
+        assert r["distinct"] == 1.0 if r["method"] == "constant velocity" else 1.0 <= r["distinct"] <= 20.0
+        assert r["mean_step_m"]["train"] > 0 and r["mean_step_m"]["test"] > 0
     assert set(result["average"]) == METHODS
     assert md.startswith("| method | eth ADE/FDE | hotel ADE/FDE |") and "average ADE/FDE | FDE/ADE |" in md
     assert all(f"| {m} |" in md for m in METHODS)

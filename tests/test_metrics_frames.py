@@ -19,6 +19,7 @@ from lerobot_sfm.frames import (
 )
 from lerobot_sfm.metrics import (
     ade,
+    distinct_samples,
     fde,
     fde_ade_ratio,
     histogram_edges,
@@ -46,6 +47,14 @@ def test_best_of_k_takes_ade_and_fde_minima_separately():
     b2 = torch.tensor([[1.0, 5.0], [0.0, 0.0]])  # ADE 3, FDE 5: the minima now come from different samples
     samples = torch.stack([a, b2, c])[None]
     assert float(min_ade(samples, truth)) == 3.0 and float(min_fde(samples, truth)) == 1.0
+
+
+def test_distinct_samples_counts_each_repeat_once():
+    base = torch.rand(2, 3, 2, 5) + 10.0 * torch.arange(3.0)[None, :, None, None]  # paths >= 9 apart
+    row0 = torch.stack([base[0, 0], base[0, 1], base[0, 0] + 1e-6, base[0, 1], base[0, 2]])  # 2 repeats
+    row1 = torch.stack([base[1, 0], base[1, 0], base[1, 0], base[1, 0], base[1, 0] + 0.1])  # 3 repeats
+    assert distinct_samples(torch.stack([row0, row1])).tolist() == [3, 2]
+    assert distinct_samples(torch.stack([row0, row1]), tol=1.0).tolist() == [3, 1]
 
 
 def test_jsd_is_zero_for_equal_and_ln2_for_disjoint_histograms():
