@@ -19,7 +19,7 @@ import torch
 from torch import Tensor
 
 from .dense import DenseFlowConfig, DenseFlowModel
-from .frames import check_frame, frame_scale, from_frame, rotate_plane, to_frame
+from .frames import check_frame, frame_scale, from_frame, heading_angle, rotate_plane, to_frame
 from .model import SFMModel, SFMModelConfig, check_finite
 from .train import fit
 
@@ -84,6 +84,10 @@ class Forecaster:
         scale: physical units per model unit (default: measured on the training windows).
         method: ``"sfm"`` (:class:`SFMModel`) or ``"dense"`` (:class:`DenseFlowModel`, the ablation
             without primitives).
+        heading: turn every window about its anchor so that its observed prefix heads along the first
+            axis (:func:`lerobot_sfm.frames.heading_angle`), and every forecast back. The model then
+            sees motion relative to the walker's own heading: a dictionary spends no atoms on the
+            same turn in every direction, and a scene's walking directions carry over to another's.
         model: overrides of :class:`SFMModelConfig` fields (``num_atoms``, ``max_atom_len``, ...),
             or of :class:`DenseFlowConfig` fields for ``method="dense"``.
     """
@@ -96,9 +100,12 @@ class Forecaster:
         frame: str = "displacement",
         scale: float | None = None,
         method: str = "sfm",
+        heading: bool = False,
         **model: object,
     ) -> None:
         check_frame(frame)
+        if heading and channels < 2:
+            raise ValueError(f"heading turns the plane of the first two coordinates: needs 2, got {channels}")
         if method not in METHODS:
             raise ValueError(f"unknown method {method!r}: use one of {METHODS}")
         if obs_len < 2:
@@ -106,7 +113,7 @@ class Forecaster:
                 f"obs_len must be >= 2 (constant velocity and the frames need two points), got {obs_len}"
             )
         self.obs_len, self.pred_len, self.frame, self.scale = obs_len, pred_len, frame, scale
-        self.method = method
+        self.method, self.heading = method, heading
         length = obs_len + pred_len
         if method == "sfm":
             self.config = SFMModelConfig(
@@ -140,7 +147,18 @@ class Forecaster:
     def encode(self, windows: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """Physical windows ``(N, C, L)`` to model-frame trajectories, validity and context."""
         y, valid = to_frame(windows, self.anchor_index, self.frame, self.scale)
+        if self.heading:  # both frames are linear in the motion about the anchor
+            y = rotate_plane(y, -heading_angle(windows[..., : self.obs_len]))
         return y, valid, self.context(y[..., : self.obs_len])
+
+    def to_world(self, y: Tensor, observed: Tensor) -> Tensor:
+        """Model-frame trajectories ``(B, S, C, L)`` of the prefixes ``observed`` ``(B, C, T_obs)`` back
+        to physical coordinates (turned back first, with ``heading``)."""
+        if self.heading:
+            angle = heading_angle(observed).repeat_interleave(y.shape[1])
+            y = rotate_plane(y.flatten(0, 1), angle).reshape(y.shape)
+        anchor = observed[..., -1][:, None].expand(-1, y.shape[1], -1)
+        return from_frame(y, anchor, self.anchor_index, self.frame, self.scale)
 
     def context(self, observed_frame: Tensor) -> Tensor:
         """``(B, C*T_obs)`` context from the observed prefix in the model frame."""
@@ -175,6 +193,11 @@ class Forecaster:
         self._check(windows, self.obs_len + self.pred_len, "training windows")
         if rotate and self.config.channels < 2:
             raise ValueError(f"rotate needs at least 2 coordinates (a plane), got {self.config.channels}")
+        if rotate and self.heading:
+            raise ValueError(
+                "rotate turns windows by random angles, and heading turns every window to its own "
+                "heading first, which undoes them: use one of the two"
+            )
         if speed_range is not None and not 0 < speed_range[0] <= speed_range[1]:
             raise ValueError(
                 f"speed_range must be (low, high) with 0 < low <= high, got {tuple(speed_range)}"
@@ -250,9 +273,7 @@ class Forecaster:
             shape = (observed.shape[0] * num_samples, rows, self.config.length)
             sampling["noise"] = torch.zeros(shape)
         gen = self.model.generate(cond, num_samples, **sampling)  # (B, S, C, L)
-        anchor = observed[..., -1][:, None].expand(-1, num_samples, -1)
-        path = from_frame(gen, anchor, self.anchor_index, self.frame, self.scale)
-        return path[..., self.obs_len :]
+        return self.to_world(gen, observed)[..., self.obs_len :]
 
     def save(self, path: str | Path, **extra: object) -> None:
         """Write the fitted forecaster (method, split, frame, scale, config, weights) to one file.
@@ -271,6 +292,7 @@ class Forecaster:
             "pred_len": self.pred_len,
             "frame": self.frame,
             "scale": self.scale,
+            "heading": self.heading,
             "method": self.method,
             "config": config,
             "state": self.model.state_dict(),
@@ -296,6 +318,7 @@ class Forecaster:
                 frame=blob["frame"],
                 scale=blob["scale"],
                 method=blob["method"],
+                heading=blob.get("heading", False),  # files saved before the option have none
                 **blob["config"],
             )
             f.model.load_state_dict(blob["state"])
@@ -318,5 +341,4 @@ class Forecaster:
         y, valid, _ = self.encode(windows)
         events = self.model.infer_placement(y, valid, sample=False)
         y_hat, _ = self.model.compose(events)
-        x_hat = from_frame(y_hat, windows[..., self.anchor_index], self.anchor_index, self.frame, self.scale)
-        return x_hat, events
+        return self.to_world(y_hat[:, None], windows[..., : self.obs_len])[:, 0], events

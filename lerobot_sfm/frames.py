@@ -56,6 +56,13 @@ def rotate_plane(y: Tensor, angle: Tensor) -> Tensor:
     return out
 
 
+def heading_angle(observed: Tensor) -> Tensor:
+    """``(B,)`` direction, in the plane of the first two coordinates, of each observed prefix's
+    overall motion ``x_last - x_first`` (``(B, C, T)``; 0 for a prefix that does not move)."""
+    move = observed[:, :2, -1] - observed[:, :2, 0]
+    return torch.atan2(move[:, 1], move[:, 0])
+
+
 def frame_scale(x: Tensor, anchor_index: int, frame: str) -> float:
     """Dataset-level scale: the RMS of the frame's raw values over ``x`` ``(N, C, T)``."""
     y, valid = to_frame(x, anchor_index, frame, 1.0)

@@ -80,6 +80,12 @@ def add_common_args(p: argparse.ArgumentParser, default_steps: int = 3000) -> No
         help="sfm and dense train on windows turned by random angles in the x-y plane (augmentation)",
     )
     p.add_argument(
+        "--heading",
+        action="store_true",
+        help="sfm and dense see every window turned to its observed heading (Forecaster(heading=True)), "
+        "their forecasts turned back",
+    )
+    p.add_argument(
         "--speed-range",
         type=float,
         nargs=2,
@@ -152,6 +158,8 @@ def settings(args: argparse.Namespace) -> dict:
         cfg["rotate"] = True
     if args.speed_range is not None:  # as above
         cfg["speed_range"] = list(args.speed_range)
+    if args.heading:  # as above
+        cfg["heading"] = True
     return cfg
 
 
@@ -179,7 +187,10 @@ def build(
         if "energy" in overrides:
             overrides = {**overrides, "energy": {**cfg["sfm"]["energy"], **overrides["energy"]}}
     kwargs.update(overrides)
-    return Forecaster(channels, obs, pred, frame=frame or cfg["frame"], method=method, **kwargs)
+    heading = cfg.get("heading", False)
+    return Forecaster(
+        channels, obs, pred, frame=frame or cfg["frame"], method=method, heading=heading, **kwargs
+    )
 
 
 def best_of(

@@ -7,6 +7,7 @@ from lerobot_sfm.data.lasa import load_lasa
 from lerobot_sfm.data.windows import make_windows
 from lerobot_sfm.demo import medoid
 from lerobot_sfm.forecast import Forecaster, constant_velocity
+from lerobot_sfm.frames import rotate_plane
 from lerobot_sfm.metrics import ade, fde, min_ade
 
 SHAPES = ["CShape", "GShape", "Sine"]
@@ -112,6 +113,34 @@ def test_augmentations_train_on_transformed_windows_with_their_own_context(
         Forecaster(1, 8, 12).fit(train[:, :1], steps=1, rotate=True)
     with pytest.raises(ValueError, match="0 < low <= high"):
         Forecaster(2, 8, 12).fit(train, steps=1, speed_range=(2.0, 0.5))
+
+
+@pytest.mark.parametrize("method", ["sfm", "dense"])
+def test_heading_frame_forecasts_turn_with_the_observed_prefix(lasa_windows, tmp_path, method):
+    train, test = lasa_windows
+    sizes = dict(num_atoms=8, max_atom_len=4) if method == "sfm" else {}
+    f = Forecaster(2, 8, 12, method=method, heading=True, dim=16, depth=1, **sizes)
+    f.fit(train, steps=3, batch_size=8, progress=False)
+    y, _, context = f.encode(test[:4])
+    motion = y[:, :, 1:8].sum(-1) if f.frame == "displacement" else y[:, :, 0].neg()  # x_anchor - x_first
+    assert bool((motion[:, 0] > 0).all()) and float(motion[:, 1].abs().max()) < 1e-4  # along the first axis
+    # the whole window turned about its anchor: the same model frame, the same forecasts turned
+    angle = torch.tensor([0.3, 1.7, -2.4, 3.0])
+    anchor = test[:4, :, 7:8]
+    turned = rotate_plane(test[:4] - anchor, angle) + anchor
+    torch.testing.assert_close(f.encode(turned)[2], context, atol=1e-4, rtol=1e-4)
+    plain = f.predict(test[:4, :, :8], 3, deterministic=True)
+    again = f.predict(turned[..., :8], 3, deterministic=True)
+    expected = rotate_plane((plain - anchor[:, None]).flatten(0, 1), angle.repeat_interleave(3))
+    torch.testing.assert_close(again - anchor[:, None], expected.reshape(plain.shape), atol=1e-4, rtol=1e-4)
+    f.save(tmp_path / "f.pt")
+    loaded, _ = Forecaster.load(tmp_path / "f.pt")
+    assert loaded.heading
+    torch.testing.assert_close(loaded.predict(turned[..., :8], 3, deterministic=True), again)
+    with pytest.raises(ValueError, match="use one of the two"):
+        f.fit(train, steps=1, progress=False, rotate=True)
+    with pytest.raises(ValueError, match="needs 2"):
+        Forecaster(1, 8, 12, heading=True)
 
 
 @pytest.mark.parametrize("method", ["sfm", "dense"])
