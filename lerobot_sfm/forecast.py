@@ -20,6 +20,7 @@ from torch import Tensor
 
 from .dense import DenseFlowConfig, DenseFlowModel
 from .frames import check_frame, frame_scale, from_frame, heading_angle, rotate_plane, to_frame
+from .metrics import ade, fde
 from .model import SFMModel, SFMModelConfig, check_finite
 from .train import fit
 
@@ -342,3 +343,19 @@ class Forecaster:
         events = self.model.infer_placement(y, valid, sample=False)
         y_hat, _ = self.model.compose(events)
         return self.to_world(y_hat[:, None], windows[..., : self.obs_len])[:, 0], events
+
+    @torch.no_grad()
+    def composition_errors(self, windows: Tensor, chunk: int = 4096) -> tuple[Tensor, Tensor]:
+        """Per-window ADE and FDE ``(W,)`` over the predicted steps of each window's own composition:
+        the placement inferred from the whole window, its future included, and no residual correction.
+
+        Not a forecast (it reads the future): what the dictionary can say at all, a floor under
+        what forecasts composed of its atoms can reach. ``chunk`` windows are composed at a time.
+        """
+        ades, fdes = [], []
+        for i in range(0, len(windows), chunk):
+            part = windows[i : i + chunk]
+            composed = self.reconstruct(part)[0][..., self.obs_len :]
+            ades.append(ade(composed, part[..., self.obs_len :]))
+            fdes.append(fde(composed, part[..., self.obs_len :]))
+        return torch.cat(ades), torch.cat(fdes)

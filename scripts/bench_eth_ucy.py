@@ -427,6 +427,9 @@ def evaluate_method(
             pool=args.pool,
         )
     row.update(ade=float(a.mean()), fde=float(f.mean()), distinct=float(n.double().mean()))
+    if method == "sfm":  # what the atoms can say at all: a floor under what their forecasts reach
+        a, f = forecaster.composition_errors(test)
+        row.update(composition_ade=float(a.mean()), composition_fde=float(f.mean()))
     row["fde_ade"] = fde_ade_ratio(row["fde"], row["ade"])
     return row
 

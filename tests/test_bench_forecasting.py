@@ -247,6 +247,8 @@ def test_bench_eth_ucy_smoke(shared_data, tmp_path):
     for r in result["results"]:  # distinct forecasts per window: 1 for constant velocity, at most K
         assert r["distinct"] == 1.0 if r["method"] == "constant velocity" else 1.0 <= r["distinct"] <= 20.0
         assert r["mean_step_m"]["train"] > 0 and r["mean_step_m"]["test"] > 0
+        if r["method"] == "sfm":  # the composition of each window's own placement, its future steps
+            assert r["composition_ade"] > 0 and r["composition_fde"] > 0
     assert set(result["average"]) == METHODS
     assert md.startswith("| method | eth ADE/FDE | hotel ADE/FDE |") and "average ADE/FDE | FDE/ADE |" in md
     assert all(f"| {m} |" in md for m in METHODS)

@@ -115,6 +115,18 @@ def test_augmentations_train_on_transformed_windows_with_their_own_context(
         Forecaster(2, 8, 12).fit(train, steps=1, speed_range=(2.0, 0.5))
 
 
+def test_composition_errors_score_each_windows_own_composition_in_chunks(lasa_windows):
+    train, test = lasa_windows
+    f = Forecaster(2, 8, 12, num_atoms=8, max_atom_len=4, dim=16, depth=1)
+    f.fit(train, steps=3, batch_size=8, progress=False)
+    composed, _ = f.reconstruct(test)
+    a, e = f.composition_errors(test, chunk=3)  # several chunks, the last one short
+    torch.testing.assert_close(a, ade(composed[..., 8:], test[..., 8:]))
+    torch.testing.assert_close(e, fde(composed[..., 8:], test[..., 8:]))
+    with pytest.raises(ValueError, match="primitive dictionary"):
+        Forecaster(2, 8, 12, method="dense", dim=16, depth=1).composition_errors(test)
+
+
 @pytest.mark.parametrize("method", ["sfm", "dense"])
 def test_heading_frame_forecasts_turn_with_the_observed_prefix(lasa_windows, tmp_path, method):
     train, test = lasa_windows
