@@ -20,7 +20,7 @@ from torch import Tensor
 
 from .dense import DenseFlowConfig, DenseFlowModel
 from .frames import check_frame, frame_scale, from_frame, heading_angle, rotate_plane, to_frame
-from .metrics import ade, fde
+from .metrics import ade, fde, repeated_samples
 from .model import SFMModel, SFMModelConfig, check_finite
 from .train import fit
 
@@ -73,6 +73,23 @@ def representative_samples(paths: Tensor, k: int, iters: int = 10) -> Tensor:
     empty = ~member.any(1)
     pick = torch.where(empty, seeds, pick)  # a cluster that lost every member: its seed sample
     return paths[rows[:, None], pick]
+
+
+def first_distinct(paths: Tensor, k: int) -> Tensor:
+    """``k`` of each row's samples ``(B, S, C, T)``: those that repeat no earlier sample, in draw order,
+    then (where fewer than ``k`` are distinct) the repeats, in draw order.
+
+    Keeping the first ``k`` distinct draws is sampling ``k`` forecasts without replacement from the
+    generator's own distribution: a discrete generator (sfm's compositions) can draw one forecast
+    several times, and best-of-``k`` gains nothing from a guess it already has.
+    """
+    if not 1 <= k <= paths.shape[1]:
+        raise ValueError(f"k must be in 1..{paths.shape[1]} (the samples drawn per row), got {k}")
+    order = repeated_samples(paths).to(torch.uint8).argsort(dim=1, stable=True)[:, :k]
+    return paths[torch.arange(len(paths), device=paths.device)[:, None], order]
+
+
+KEEP = {"representatives": representative_samples, "distinct": first_distinct}
 
 
 class Forecaster:
@@ -237,6 +254,7 @@ class Forecaster:
         deterministic: bool = False,
         anchor_prefix: bool = True,
         pool: int | None = None,
+        keep: str = "representatives",
         **sampling,
     ) -> Tensor:
         """Future paths ``(B, num_samples, C, T_pred)`` from observed prefixes ``(B, C, T_obs)``.
@@ -245,9 +263,13 @@ class Forecaster:
         observed part to the events the dictionary side finds there, so the flow only places the
         events of the future around them (the prefix anchors the placement). For
         ``method="dense"`` it fixes the observed coordinates themselves. ``pool`` draws that many
-        samples per prefix and keeps ``num_samples`` representatives (:func:`representative_samples`).
+        samples per prefix and keeps ``num_samples`` of them: ``keep="representatives"`` k-means
+        medoids (:func:`representative_samples`), ``"distinct"`` the first distinct draws
+        (:func:`first_distinct`).
         """
         self._check(observed, self.obs_len, "observed prefix")
+        if keep not in KEEP:
+            raise ValueError(f"unknown keep {keep!r}: use one of {sorted(KEEP)}")
         if pool is not None:
             if pool < num_samples or deterministic:
                 raise ValueError(
@@ -255,7 +277,7 @@ class Forecaster:
                     "must be at least num_samples, and the deterministic forecast has nothing to choose from"
                 )
             drawn = self.predict(observed, pool, anchor_prefix=anchor_prefix, **sampling)
-            return representative_samples(drawn, num_samples)
+            return KEEP[keep](drawn, num_samples)
         if self.scale is None:
             raise ValueError("the forecaster is not fitted: call fit() first (its frame scale is unknown)")
         self.model.eval()

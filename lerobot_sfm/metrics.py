@@ -37,17 +37,22 @@ def min_fde(samples: Tensor, truth: Tensor) -> Tensor:
     return fde(samples, truth[:, None]).amin(1)
 
 
+def repeated_samples(samples: Tensor, tol: float = 1e-4) -> Tensor:
+    """``(B, K)``: whether each of a row's samples ``(B, K, C, T)`` repeats an earlier one of the row,
+    two samples being the same when no step of one is farther than ``tol`` (physical units) from the
+    other's."""
+    gap = (samples[:, :, None] - samples[:, None]).norm(dim=-2).amax(-1)  # (B, K, K) worst step apart
+    earlier = torch.ones(gap.shape[1:], dtype=torch.bool, device=gap.device).tril(-1)
+    return ((gap <= tol) & earlier).any(-1)
+
+
 def distinct_samples(samples: Tensor, tol: float = 1e-4) -> Tensor:
     """How many of each row's K samples differ from every earlier one, ``(B, K, C, T)`` to ``(B,)``.
 
-    Two samples are the same when no step of one is farther than ``tol`` (physical units) from the
-    other's. Best-of-K spends a guess on every repeat, so fewer than K distinct samples is a
-    forecast set smaller than it looks (a discrete generator can draw one composition twice).
+    Best-of-K spends a guess on every repeat, so fewer than K distinct samples is a forecast set
+    smaller than it looks (a discrete generator can draw one composition twice).
     """
-    gap = (samples[:, :, None] - samples[:, None]).norm(dim=-2).amax(-1)  # (B, K, K) worst step apart
-    earlier = torch.ones(gap.shape[1:], dtype=torch.bool, device=gap.device).tril(-1)
-    repeat = ((gap <= tol) & earlier).any(-1)  # (B, K): the same as some earlier sample
-    return (~repeat).sum(1)
+    return (~repeated_samples(samples, tol)).sum(1)
 
 
 def fde_ade_ratio(fde_value: float, ade_value: float) -> float:

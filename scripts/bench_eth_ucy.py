@@ -16,7 +16,8 @@ and dense share the network sizes, frame, steps and seed. Writes ``results.json`
 under ``--out`` and prints the table, and keeps every fitted model in ``<out>/models`` (re-scored,
 not retrained, by a ``--reuse`` run that changes only the sampling: ``--guidance``, ``--temperature``,
 ``--samples``, ``--pool``). ``--pool N`` draws N samples per window and scores ``--samples``
-representatives of them (k-means medoids; no ground truth is read). Evaluation runs in chunks of
+representatives of them (k-means medoids; ``--keep distinct``: the first distinct draws, sampling
+without replacement; no ground truth is read). Evaluation runs in chunks of
 ``--eval-batch`` windows (UNIV).
 
 The helpers below are shared with ``bench_3d.py`` and ``bench_ablations.py`` (same folder).
@@ -110,6 +111,13 @@ def add_common_args(p: argparse.ArgumentParser, default_steps: int = 3000) -> No
         default=None,
         help="draw this many samples per window and score --samples representatives of them (k-means "
         "medoids, no ground truth read: lerobot_sfm.forecast.representative_samples); default: none",
+    )
+    p.add_argument(
+        "--keep",
+        default="representatives",
+        choices=("representatives", "distinct"),
+        help="which --samples of the --pool to score: k-means medoids, or the first distinct draws "
+        "(sampling without replacement: lerobot_sfm.forecast.first_distinct)",
     )
     p.add_argument("--val-windows", type=int, default=256, help="validation windows for picking guidance")
     p.add_argument("--eval-batch", type=int, default=256, help="windows per sampling chunk")
@@ -205,6 +213,7 @@ def best_of(
     desc: str = "eval",
     temperature: float = 1.0,
     pool: int | None = None,
+    keep: str = "representatives",
 ) -> tuple[Tensor, Tensor, Tensor]:
     """Per-window minADE, minFDE and distinct forecasts ``(W,)`` of ``samples`` (:func:`distinct_samples`);
     ``None`` is constant velocity.
@@ -220,7 +229,7 @@ def best_of(
     ades, fdes, distinct = [], [], []
     for i in tqdm(range(0, len(windows), chunk), desc=desc, disable=not progress, dynamic_ncols=True):
         s = forecaster.predict(
-            observed[i : i + chunk], samples, guidance=guidance, temperature=temperature, pool=pool
+            observed[i : i + chunk], samples, guidance=guidance, temperature=temperature, pool=pool, keep=keep
         )
         ades.append(min_ade(s, future[i : i + chunk]))
         fdes.append(min_fde(s, future[i : i + chunk]))
@@ -307,10 +316,12 @@ def row_settings(
         made_by["temperature"] = args.temperature
     if args.pool is not None:  # as above
         made_by["pool"] = args.pool
+    if args.keep != "representatives":  # as above
+        made_by["keep"] = args.keep
     return method_settings(json.loads(json.dumps(made_by)))
 
 
-SAMPLING_SETTINGS = ("samples", "guidance", "val_windows", "eval_batch", "temperature", "pool")
+SAMPLING_SETTINGS = ("samples", "guidance", "val_windows", "eval_batch", "temperature", "pool", "keep")
 
 
 def training_settings(made_by: dict) -> dict:
@@ -397,6 +408,7 @@ def evaluate_method(
                         g,
                         temperature=t,
                         pool=args.pool,
+                        keep=args.keep,
                     )[0].mean()
                 )
                 for g, t in grid
@@ -418,6 +430,7 @@ def evaluate_method(
             label,
             temperature=temperature,
             pool=args.pool,
+            keep=args.keep,
         )
         row.update(
             eval_s=time.perf_counter() - start,
@@ -425,6 +438,7 @@ def evaluate_method(
             temperature=temperature,
             samples=args.samples,
             pool=args.pool,
+            keep=args.keep if args.pool is not None else None,
         )
     row.update(ade=float(a.mean()), fde=float(f.mean()), distinct=float(n.double().mean()))
     if method == "sfm":  # what the atoms can say at all: a floor under what their forecasts reach

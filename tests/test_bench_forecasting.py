@@ -15,7 +15,7 @@ import pytest
 import torch
 
 from lerobot_sfm.dense import DenseFlowConfig, DenseFlowModel
-from lerobot_sfm.forecast import Forecaster, representative_samples
+from lerobot_sfm.forecast import Forecaster, first_distinct, representative_samples
 
 REPO = Path(__file__).resolve().parents[1]
 C, L, OBS = 2, 20, 8
@@ -334,8 +334,23 @@ def test_forecaster_pool_keeps_representatives_of_its_draws():
     kept = f.predict(observed, 4, pool=12)
     assert kept.shape == (3, 4, C, L - OBS)
     torch.testing.assert_close(kept, representative_samples(drawn, 4))
+    torch.manual_seed(1)
+    torch.testing.assert_close(f.predict(observed, 4, pool=12, keep="distinct"), first_distinct(drawn, 4))
+    with pytest.raises(ValueError, match="unknown keep"):
+        f.predict(observed, 4, pool=12, keep="medoids")
     with pytest.raises(ValueError, match="at least num_samples"):
         f.predict(observed, 4, pool=3)
+
+
+def test_first_distinct_keeps_distinct_draws_in_order_then_the_repeats():
+    a, b, c = (torch.full((C, 3), float(v)) for v in (0, 1, 2))
+    paths = torch.stack([torch.stack([a, a, b, a, c, b]), torch.stack([a, a, a, a, a, b])])
+    kept = first_distinct(paths, 4)
+    torch.testing.assert_close(kept[0], torch.stack([a, b, c, a]))  # a, b, c; then the first repeat
+    torch.testing.assert_close(kept[1], torch.stack([a, b, a, a]))  # only two distinct: repeats fill
+    assert torch.equal(first_distinct(paths, 6)[0], torch.stack([a, b, c, a, a, b]))
+    with pytest.raises(ValueError, match=r"k must be in 1\.\.6"):
+        first_distinct(paths, 7)
 
 
 def test_bench_rescores_saved_models_when_only_the_sampling_changes(shared_data, tmp_path):
@@ -362,6 +377,16 @@ def test_bench_rescores_saved_models_when_only_the_sampling_changes(shared_data,
         "constant velocity": None,
         "sfm": 40,
         "dense": 40,
+    }
+    printed = []  # and the first distinct draws of the pool instead of its medoids
+    distinct, _ = run_script(
+        "bench_eth_ucy.py", out, *args, "--pool", "40", "--keep", "distinct", stdout=printed
+    )
+    assert printed[0].count("re-scoring the model saved in") == 2
+    assert {r["method"]: r.get("keep") for r in distinct["results"]} == {
+        "constant velocity": None,
+        "sfm": "distinct",
+        "dense": "distinct",
     }
     # a saved model whose training settings differ is never used: another seed trains again
     (out / "rows" / "eth__sfm.json").unlink()  # no row to compare: only the model's own record decides
