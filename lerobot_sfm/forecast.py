@@ -106,6 +106,8 @@ class Forecaster:
             axis (:func:`lerobot_sfm.frames.heading_angle`), and every forecast back. The model then
             sees motion relative to the walker's own heading: a dictionary spends no atoms on the
             same turn in every direction, and a scene's walking directions carry over to another's.
+            Measured on B2 (``docs/benchmarks.md``): sfm's atoms then say the windows far better,
+            but its forecasts are no better than with ``fit(rotate=True)``; hence off.
         model: overrides of :class:`SFMModelConfig` fields (``num_atoms``, ``max_atom_len``, ...),
             or of :class:`DenseFlowConfig` fields for ``method="dense"``.
     """
@@ -205,8 +207,8 @@ class Forecaster:
         ``speed_range`` ``(low, high)`` scales every training window's motion about its anchor by a
         factor drawn log-uniformly from it: the same path walked faster or slower, for test scenes
         whose walkers are faster or slower than the training scenes' (B2 prints each split's mean
-        step). Both augmentations draw from their own streams, so the
-        windows of every batch are those of a run without them.
+        step; measured there on ETH, ``docs/benchmarks.md``: no help to sfm). Both augmentations
+        draw from their own streams, so the windows of every batch are those of a run without them.
         """
         self._check(windows, self.obs_len + self.pred_len, "training windows")
         if rotate and self.config.channels < 2:
