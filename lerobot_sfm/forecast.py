@@ -373,8 +373,9 @@ class Forecaster:
         """Per-window ADE and FDE ``(W,)`` over the predicted steps of each window's own composition:
         the placement inferred from the whole window, its future included, and no residual correction.
 
-        Not a forecast (it reads the future): what the dictionary can say at all, a floor under
-        what forecasts composed of its atoms can reach. ``chunk`` windows are composed at a time.
+        Not a forecast (it reads the future): how well the dictionary side says the windows. Not a
+        strict floor under the forecasts either: the residual correction, or a sampled placement
+        better than the inferred one, can go below it. ``chunk`` windows are composed at a time.
         """
         ades, fdes = [], []
         for i in range(0, len(windows), chunk):

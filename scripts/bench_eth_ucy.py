@@ -441,7 +441,7 @@ def evaluate_method(
             keep=args.keep if args.pool is not None else None,
         )
     row.update(ade=float(a.mean()), fde=float(f.mean()), distinct=float(n.double().mean()))
-    if method == "sfm":  # what the atoms can say at all: a floor under what their forecasts reach
+    if method == "sfm":  # how well the dictionary side says the test windows (it reads their future)
         a, f = forecaster.composition_errors(test)
         row.update(composition_ade=float(a.mean()), composition_fde=float(f.mean()))
     row["fde_ade"] = fde_ade_ratio(row["fde"], row["ade"])
