@@ -36,7 +36,7 @@ import torch
 from torch import Tensor
 from tqdm.auto import tqdm
 
-from lerobot_sfm.forecast import Forecaster, constant_velocity
+from lerobot_sfm.forecast import KEEP, Forecaster, constant_velocity
 from lerobot_sfm.metrics import distinct_samples, fde_ade_ratio, min_ade, min_fde
 
 REPO = Path(__file__).resolve().parents[1]
@@ -115,7 +115,7 @@ def add_common_args(p: argparse.ArgumentParser, default_steps: int = 3000) -> No
     p.add_argument(
         "--keep",
         default="representatives",
-        choices=("representatives", "distinct"),
+        choices=sorted(KEEP),
         help="which --samples of the --pool to score: k-means medoids, or the first distinct draws "
         "(sampling without replacement: lerobot_sfm.forecast.first_distinct)",
     )

@@ -134,7 +134,7 @@ def test_heading_frame_forecasts_turn_with_the_observed_prefix(lasa_windows, tmp
     f = Forecaster(2, 8, 12, method=method, heading=True, dim=16, depth=1, **sizes)
     f.fit(train, steps=3, batch_size=8, progress=False)
     y, _, context = f.encode(test[:4])
-    motion = y[:, :, 1:8].sum(-1) if f.frame == "displacement" else y[:, :, 0].neg()  # x_anchor - x_first
+    motion = y[:, :, 1:8].sum(-1)  # displacement frame: x_anchor - x_first
     assert bool((motion[:, 0] > 0).all()) and float(motion[:, 1].abs().max()) < 1e-4  # along the first axis
     # the whole window turned about its anchor: the same model frame, the same forecasts turned
     angle = torch.tensor([0.3, 1.7, -2.4, 3.0])
