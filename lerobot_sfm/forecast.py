@@ -19,12 +19,15 @@ import torch
 from torch import Tensor
 
 from .dense import DenseFlowConfig, DenseFlowModel
-from .frames import check_frame, frame_scale, from_frame, heading_angle, rotate_plane, to_frame
+from .frames import check_frame, frame_scale, from_frame, heading_angle, pace, rotate_plane, to_frame
 from .metrics import ade, fde, repeated_samples
 from .model import SFMModel, SFMModelConfig, check_finite
 from .train import fit
 
 METHODS = ("sfm", "dense")
+# With ``pace``, a walker standing still would have its jitter blown up to a full walk; windows
+# slower than this fraction of the training windows' mean pace are scaled as if at that fraction.
+PACE_FLOOR = 0.2
 
 
 def constant_velocity(observed: Tensor, pred_len: int) -> Tensor:
@@ -108,6 +111,11 @@ class Forecaster:
             same turn in every direction, and a scene's walking directions carry over to another's.
             Measured on B2 (``docs/benchmarks.md``): sfm's atoms then say the windows far better,
             but its forecasts are no better than with ``fit(rotate=True)``; hence off.
+        pace: divide every window's motion about its anchor by its observed prefix's pace (mean step
+            length, :func:`lerobot_sfm.frames.pace`, over the training windows' mean pace, at least
+            :data:`PACE_FLOOR`), and multiply every forecast back. The model then sees motion in
+            units of the walker's own speed: one atom serves a slow and a fast walker, and a test
+            scene whose walkers are faster than any training scene's (B2's ETH) is not out of range.
         model: overrides of :class:`SFMModelConfig` fields (``num_atoms``, ``max_atom_len``, ...),
             or of :class:`DenseFlowConfig` fields for ``method="dense"``.
     """
@@ -121,6 +129,7 @@ class Forecaster:
         scale: float | None = None,
         method: str = "sfm",
         heading: bool = False,
+        pace: bool = False,
         **model: object,
     ) -> None:
         check_frame(frame)
@@ -133,7 +142,8 @@ class Forecaster:
                 f"obs_len must be >= 2 (constant velocity and the frames need two points), got {obs_len}"
             )
         self.obs_len, self.pred_len, self.frame, self.scale = obs_len, pred_len, frame, scale
-        self.method, self.heading = method, heading
+        self.method, self.heading, self.pace = method, heading, pace
+        self.pace_ref: float | None = None  # the training windows' mean pace, measured by fit()
         length = obs_len + pred_len
         if method == "sfm":
             self.config = SFMModelConfig(
@@ -164,18 +174,35 @@ class Forecaster:
             )
         check_finite(what, x)
 
+    def canonical(self, observed: Tensor) -> tuple[Tensor | None, Tensor | None]:
+        """The turn ``(B,)`` (``heading``) and the speed factor ``(B,)`` (``pace``) that take each window
+        of the prefixes ``observed`` ``(B, C, T_obs)`` to the model's frame; ``None`` where off."""
+        angle = heading_angle(observed) if self.heading else None
+        if not self.pace:
+            return angle, None
+        if self.pace_ref is None:
+            raise ValueError("the forecaster is not fitted: call fit() first (its reference pace is unknown)")
+        return angle, (pace(observed) / self.pace_ref).clamp(min=PACE_FLOOR)
+
     def encode(self, windows: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """Physical windows ``(N, C, L)`` to model-frame trajectories, validity and context."""
         y, valid = to_frame(windows, self.anchor_index, self.frame, self.scale)
-        if self.heading:  # both frames are linear in the motion about the anchor
-            y = rotate_plane(y, -heading_angle(windows[..., : self.obs_len]))
+        angle, factor = self.canonical(windows[..., : self.obs_len])
+        # both frames are linear in the motion about the anchor, so turning and scaling commute with them
+        if angle is not None:
+            y = rotate_plane(y, -angle)
+        if factor is not None:
+            y = y / factor[:, None, None]
         return y, valid, self.context(y[..., : self.obs_len])
 
     def to_world(self, y: Tensor, observed: Tensor) -> Tensor:
         """Model-frame trajectories ``(B, S, C, L)`` of the prefixes ``observed`` ``(B, C, T_obs)`` back
-        to physical coordinates (turned back first, with ``heading``)."""
-        if self.heading:
-            angle = heading_angle(observed).repeat_interleave(y.shape[1])
+        to physical coordinates (scaled and turned back first, with ``pace`` and ``heading``)."""
+        angle, factor = self.canonical(observed)
+        if factor is not None:
+            y = y * factor[:, None, None, None]
+        if angle is not None:
+            angle = angle.repeat_interleave(y.shape[1])
             y = rotate_plane(y.flatten(0, 1), angle).reshape(y.shape)
         anchor = observed[..., -1][:, None].expand(-1, y.shape[1], -1)
         return from_frame(y, anchor, self.anchor_index, self.frame, self.scale)
@@ -209,6 +236,7 @@ class Forecaster:
         whose walkers are faster or slower than the training scenes' (B2 prints each split's mean
         step; measured there on ETH, ``docs/benchmarks.md``: no help to sfm). Both augmentations
         draw from their own streams, so the windows of every batch are those of a run without them.
+        With ``pace`` the reference pace is measured here too, on the observed prefixes.
         """
         self._check(windows, self.obs_len + self.pred_len, "training windows")
         if rotate and self.config.channels < 2:
@@ -218,6 +246,11 @@ class Forecaster:
                 "rotate turns windows by random angles, and heading turns every window to its own "
                 "heading first, which undoes them: use one of the two"
             )
+        if speed_range is not None and self.pace:
+            raise ValueError(
+                "speed_range scales windows' motion, and pace divides every window by its own pace, "
+                "which undoes it: use one of the two"
+            )
         if speed_range is not None and not 0 < speed_range[0] <= speed_range[1]:
             raise ValueError(
                 f"speed_range must be (low, high) with 0 < low <= high, got {tuple(speed_range)}"
@@ -225,6 +258,8 @@ class Forecaster:
         torch.manual_seed(seed)
         if self.scale is None:
             self.scale = frame_scale(windows, self.anchor_index, self.frame)
+        if self.pace and self.pace_ref is None:
+            self.pace_ref = float(pace(windows[..., : self.obs_len]).mean().clamp(min=1e-8))
         y, valid, cond = self.encode(windows)
         if self.method == "sfm":
             self.model.dictionary.init_from_segments(y, valid, generator=torch.Generator().manual_seed(seed))
@@ -318,6 +353,7 @@ class Forecaster:
             "frame": self.frame,
             "scale": self.scale,
             "heading": self.heading,
+            "pace_ref": self.pace_ref,
             "method": self.method,
             "config": config,
             "state": self.model.state_dict(),
@@ -343,9 +379,11 @@ class Forecaster:
                 frame=blob["frame"],
                 scale=blob["scale"],
                 method=blob["method"],
-                heading=blob.get("heading", False),  # files saved before the option have none
+                heading=blob.get("heading", False),  # files saved before the options have none
+                pace=blob.get("pace_ref") is not None,
                 **blob["config"],
             )
+            f.pace_ref = blob.get("pace_ref")
             f.model.load_state_dict(blob["state"])
         except Exception as err:
             raise ValueError(

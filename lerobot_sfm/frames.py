@@ -63,6 +63,11 @@ def heading_angle(observed: Tensor) -> Tensor:
     return torch.atan2(move[:, 1], move[:, 0])
 
 
+def pace(observed: Tensor) -> Tensor:
+    """``(B,)`` mean distance between consecutive points of each observed prefix ``(B, C, T)``."""
+    return observed.diff(dim=-1).norm(dim=1).mean(-1)
+
+
 def frame_scale(x: Tensor, anchor_index: int, frame: str) -> float:
     """Dataset-level scale: the RMS of the frame's raw values over ``x`` ``(N, C, T)``."""
     y, valid = to_frame(x, anchor_index, frame, 1.0)

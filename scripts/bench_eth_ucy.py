@@ -87,6 +87,12 @@ def add_common_args(p: argparse.ArgumentParser, default_steps: int = 3000) -> No
         "their forecasts turned back",
     )
     p.add_argument(
+        "--pace",
+        action="store_true",
+        help="sfm and dense see every window's motion divided by its observed pace (Forecaster(pace=True)), "
+        "their forecasts multiplied back",
+    )
+    p.add_argument(
         "--speed-range",
         type=float,
         nargs=2,
@@ -166,8 +172,9 @@ def settings(args: argparse.Namespace) -> dict:
         cfg["rotate"] = True
     if args.speed_range is not None:  # as above
         cfg["speed_range"] = list(args.speed_range)
-    if args.heading:  # as above
-        cfg["heading"] = True
+    for flag in ("heading", "pace"):  # as above
+        if getattr(args, flag):
+            cfg[flag] = True
     return cfg
 
 
@@ -195,10 +202,8 @@ def build(
         if "energy" in overrides:
             overrides = {**overrides, "energy": {**cfg["sfm"]["energy"], **overrides["energy"]}}
     kwargs.update(overrides)
-    heading = cfg.get("heading", False)
-    return Forecaster(
-        channels, obs, pred, frame=frame or cfg["frame"], method=method, heading=heading, **kwargs
-    )
+    frames = {flag: cfg.get(flag, False) for flag in ("heading", "pace")}
+    return Forecaster(channels, obs, pred, frame=frame or cfg["frame"], method=method, **frames, **kwargs)
 
 
 def best_of(

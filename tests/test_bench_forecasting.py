@@ -395,6 +395,17 @@ def test_bench_rescores_saved_models_when_only_the_sampling_changes(shared_data,
     assert "re-scoring" not in printed[0]
 
 
+def test_bench_frame_options_reach_the_saved_models(shared_data, tmp_path):
+    """--heading and --pace build forecasters in those frames, saved with them for re-scoring."""
+    out = tmp_path / "b2"
+    args = ["--root", str(shared_data / "eth_ucy"), "--scenes", "eth", "--methods", "sfm", "dense"]
+    run_script("bench_eth_ucy.py", out, *args, "--heading", "--pace")
+    for method in ("sfm", "dense"):
+        loaded, extra = Forecaster.load(out / "models" / f"eth__{method}.pt")
+        assert loaded.heading and loaded.pace and loaded.pace_ref > 0
+        assert extra["training"]["cfg"]["pace"] is True
+
+
 @pytest.fixture(scope="module")
 def euroc_work(tmp_path_factory) -> Path:
     """One EuRoC conversion shared by the B3 and B6 smoke runs."""

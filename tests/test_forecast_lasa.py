@@ -6,8 +6,8 @@ import torch
 from lerobot_sfm.data.lasa import load_lasa
 from lerobot_sfm.data.windows import make_windows
 from lerobot_sfm.demo import medoid
-from lerobot_sfm.forecast import Forecaster, constant_velocity
-from lerobot_sfm.frames import rotate_plane
+from lerobot_sfm.forecast import PACE_FLOOR, Forecaster, constant_velocity
+from lerobot_sfm.frames import pace, rotate_plane
 from lerobot_sfm.metrics import ade, fde, min_ade
 
 SHAPES = ["CShape", "GShape", "Sine"]
@@ -153,6 +153,40 @@ def test_heading_frame_forecasts_turn_with_the_observed_prefix(lasa_windows, tmp
         f.fit(train, steps=1, progress=False, rotate=True)
     with pytest.raises(ValueError, match="needs 2"):
         Forecaster(1, 8, 12, heading=True)
+
+
+@pytest.mark.parametrize("method", ["sfm", "dense"])
+def test_pace_frame_forecasts_scale_with_the_observed_speed(lasa_windows, tmp_path, method):
+    train, test = lasa_windows
+    sizes = dict(num_atoms=8, max_atom_len=4) if method == "sfm" else {}
+    f = Forecaster(2, 8, 12, method=method, pace=True, dim=16, depth=1, **sizes)
+    f.fit(train, steps=3, batch_size=8, progress=False)
+    torch.testing.assert_close(f.pace_ref, float(pace(train[..., :8]).mean()))
+    fast = test[pace(test[..., :8]) >= f.pace_ref][:4]  # scaled by 1.5 or 0.5, still above the floor
+    assert len(fast) == 4
+    y, _, context = f.encode(fast)
+    steps = y[:, :, 1:8].norm(dim=1).mean(-1) * f.scale  # displacement frame: the observed steps
+    torch.testing.assert_close(steps, torch.full_like(steps, f.pace_ref))
+    plain = f.predict(fast[..., :8], 3, deterministic=True)
+    anchor = fast[..., 7:8]
+    for factor in (1.5, 0.5):  # the same path walked faster or slower: the same model frame
+        scaled = (fast - anchor) * factor + anchor
+        torch.testing.assert_close(f.encode(scaled)[2], context, atol=1e-4, rtol=1e-4)
+        again = f.predict(scaled[..., :8], 3, deterministic=True)
+        torch.testing.assert_close(
+            again - anchor[:, None], (plain - anchor[:, None]) * factor, atol=1e-4, rtol=1e-4
+        )
+    still = fast.clone()
+    still[..., :8] = anchor  # a walker standing still: scaled at the floor, not blown up
+    torch.testing.assert_close(f.canonical(still[..., :8])[1], torch.full((4,), PACE_FLOOR))
+    f.save(tmp_path / "f.pt")
+    loaded, _ = Forecaster.load(tmp_path / "f.pt")
+    assert loaded.pace and loaded.pace_ref == f.pace_ref
+    torch.testing.assert_close(loaded.predict(fast[..., :8], 3, deterministic=True), plain)
+    with pytest.raises(ValueError, match="use one of the two"):
+        f.fit(train, steps=1, progress=False, speed_range=(0.5, 2.0))
+    with pytest.raises(ValueError, match="reference pace is unknown"):
+        Forecaster(2, 8, 12, pace=True, scale=1.0, **sizes, dim=16, depth=1).predict(fast[..., :8], 1)
 
 
 @pytest.mark.parametrize("method", ["sfm", "dense"])
