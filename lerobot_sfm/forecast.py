@@ -27,6 +27,7 @@ from .train import fit
 METHODS = ("sfm", "dense")
 # With ``pace``, a walker standing still would have its jitter blown up to a full walk; windows
 # slower than this fraction of the training windows' mean pace are scaled as if at that fraction.
+# (A walker who starts off from standing still is still blown up by up to 1 / floor.)
 PACE_FLOOR = 0.2
 
 
@@ -113,9 +114,11 @@ class Forecaster:
             but its forecasts are no better than with ``fit(rotate=True)``; hence off.
         pace: divide every window's motion about its anchor by its observed prefix's pace (mean step
             length, :func:`lerobot_sfm.frames.pace`, over the training windows' mean pace, at least
-            :data:`PACE_FLOOR`), and multiply every forecast back. The model then sees motion in
+            ``pace_floor``), and multiply every forecast back. The model then sees motion in
             units of the walker's own speed: one atom serves a slow and a fast walker, and a test
             scene whose walkers are faster than any training scene's (B2's ETH) is not out of range.
+        pace_floor: the least factor ``pace`` divides by (default :data:`PACE_FLOOR`); 1 scales
+            only the windows faster than the training mean, and leaves the slower ones as they are.
         model: overrides of :class:`SFMModelConfig` fields (``num_atoms``, ``max_atom_len``, ...),
             or of :class:`DenseFlowConfig` fields for ``method="dense"``.
     """
@@ -130,11 +133,16 @@ class Forecaster:
         method: str = "sfm",
         heading: bool = False,
         pace: bool = False,
+        pace_floor: float = PACE_FLOOR,
         **model: object,
     ) -> None:
         check_frame(frame)
         if heading and channels < 2:
             raise ValueError(f"heading turns the plane of the first two coordinates: needs 2, got {channels}")
+        if not pace_floor > 0:
+            raise ValueError(
+                f"pace_floor must be > 0 (the least factor a window is divided by), got {pace_floor}"
+            )
         if method not in METHODS:
             raise ValueError(f"unknown method {method!r}: use one of {METHODS}")
         if obs_len < 2:
@@ -142,7 +150,7 @@ class Forecaster:
                 f"obs_len must be >= 2 (constant velocity and the frames need two points), got {obs_len}"
             )
         self.obs_len, self.pred_len, self.frame, self.scale = obs_len, pred_len, frame, scale
-        self.method, self.heading, self.pace = method, heading, pace
+        self.method, self.heading, self.pace, self.pace_floor = method, heading, pace, pace_floor
         self.pace_ref: float | None = None  # the training windows' mean pace, measured by fit()
         length = obs_len + pred_len
         if method == "sfm":
@@ -182,7 +190,7 @@ class Forecaster:
             return angle, None
         if self.pace_ref is None:
             raise ValueError("the forecaster is not fitted: call fit() first (its reference pace is unknown)")
-        return angle, (pace(observed) / self.pace_ref).clamp(min=PACE_FLOOR)
+        return angle, (pace(observed) / self.pace_ref).clamp(min=self.pace_floor)
 
     def encode(self, windows: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """Physical windows ``(N, C, L)`` to model-frame trajectories, validity and context."""
@@ -354,6 +362,7 @@ class Forecaster:
             "scale": self.scale,
             "heading": self.heading,
             "pace_ref": self.pace_ref,
+            "pace_floor": self.pace_floor,
             "method": self.method,
             "config": config,
             "state": self.model.state_dict(),
@@ -381,6 +390,7 @@ class Forecaster:
                 method=blob["method"],
                 heading=blob.get("heading", False),  # files saved before the options have none
                 pace=blob.get("pace_ref") is not None,
+                pace_floor=blob.get("pace_floor", PACE_FLOOR),
                 **blob["config"],
             )
             f.pace_ref = blob.get("pace_ref")

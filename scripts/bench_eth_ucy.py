@@ -36,7 +36,7 @@ import torch
 from torch import Tensor
 from tqdm.auto import tqdm
 
-from lerobot_sfm.forecast import KEEP, Forecaster, constant_velocity
+from lerobot_sfm.forecast import KEEP, PACE_FLOOR, Forecaster, constant_velocity
 from lerobot_sfm.metrics import distinct_samples, fde_ade_ratio, min_ade, min_fde
 
 REPO = Path(__file__).resolve().parents[1]
@@ -88,8 +88,13 @@ def add_common_args(p: argparse.ArgumentParser, default_steps: int = 3000) -> No
     )
     p.add_argument(
         "--pace",
-        action="store_true",
-        help="sfm and dense see every window's motion divided by its observed pace (Forecaster(pace=True)), "
+        type=float,
+        nargs="?",
+        const=PACE_FLOOR,
+        default=None,
+        metavar="FLOOR",
+        help="sfm and dense see every window's motion divided by its observed pace over the training "
+        f"windows' mean pace, at least FLOOR (default {PACE_FLOOR}; Forecaster(pace=True, pace_floor=FLOOR)), "
         "their forecasts multiplied back",
     )
     p.add_argument(
@@ -172,9 +177,12 @@ def settings(args: argparse.Namespace) -> dict:
         cfg["rotate"] = True
     if args.speed_range is not None:  # as above
         cfg["speed_range"] = list(args.speed_range)
-    for flag in ("heading", "pace"):  # as above
-        if getattr(args, flag):
-            cfg[flag] = True
+    if args.heading:  # as above
+        cfg["heading"] = True
+    if args.pace is not None:  # as above; the floor only where it is not the default
+        cfg["pace"] = True
+        if args.pace != PACE_FLOOR:
+            cfg["pace_floor"] = args.pace
     return cfg
 
 
@@ -203,6 +211,7 @@ def build(
             overrides = {**overrides, "energy": {**cfg["sfm"]["energy"], **overrides["energy"]}}
     kwargs.update(overrides)
     frames = {flag: cfg.get(flag, False) for flag in ("heading", "pace")}
+    frames["pace_floor"] = cfg.get("pace_floor", PACE_FLOOR)
     return Forecaster(channels, obs, pred, frame=frame or cfg["frame"], method=method, **frames, **kwargs)
 
 

@@ -15,7 +15,7 @@ import pytest
 import torch
 
 from lerobot_sfm.dense import DenseFlowConfig, DenseFlowModel
-from lerobot_sfm.forecast import Forecaster, first_distinct, representative_samples
+from lerobot_sfm.forecast import PACE_FLOOR, Forecaster, first_distinct, representative_samples
 
 REPO = Path(__file__).resolve().parents[1]
 C, L, OBS = 2, 20, 8
@@ -402,8 +402,12 @@ def test_bench_frame_options_reach_the_saved_models(shared_data, tmp_path):
     run_script("bench_eth_ucy.py", out, *args, "--heading", "--pace")
     for method in ("sfm", "dense"):
         loaded, extra = Forecaster.load(out / "models" / f"eth__{method}.pt")
-        assert loaded.heading and loaded.pace and loaded.pace_ref > 0
-        assert extra["training"]["cfg"]["pace"] is True
+        assert loaded.heading and loaded.pace and loaded.pace_ref > 0 and loaded.pace_floor == PACE_FLOOR
+        assert extra["training"]["cfg"]["pace"] is True and "pace_floor" not in extra["training"]["cfg"]
+    run_script("bench_eth_ucy.py", tmp_path / "floor", *args, "--pace", "1.0")
+    for method in ("sfm", "dense"):
+        loaded, extra = Forecaster.load(tmp_path / "floor" / "models" / f"eth__{method}.pt")
+        assert loaded.pace and not loaded.heading and loaded.pace_floor == 1.0
 
 
 @pytest.fixture(scope="module")
