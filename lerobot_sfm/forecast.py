@@ -117,6 +117,8 @@ class Forecaster:
             ``pace_floor``), and multiply every forecast back. The model then sees motion in
             units of the walker's own speed: one atom serves a slow and a fast walker, and a test
             scene whose walkers are faster than any training scene's (B2's ETH) is not out of range.
+            Measured on B2: sfm's ETH and HOTEL forecasts improve (-23 % and -11 % minADE) and its
+            ZARA ones get worse, the average about level; hence off.
         pace_floor: the least factor ``pace`` divides by (default :data:`PACE_FLOOR`); 1 scales
             only the windows faster than the training mean, and leaves the slower ones as they are.
         model: overrides of :class:`SFMModelConfig` fields (``num_atoms``, ``max_atom_len``, ...),
