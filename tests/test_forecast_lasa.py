@@ -127,12 +127,18 @@ def test_composition_errors_score_each_windows_own_composition_in_chunks(lasa_wi
         Forecaster(2, 8, 12, method="dense", dim=16, depth=1).composition_errors(test)
 
 
+def tiny_fitted(train, method, **frames):
+    """A tiny forecaster of ``method`` in the given frames, fitted for 3 steps (frame tests)."""
+    sizes = dict(num_atoms=8, max_atom_len=4) if method == "sfm" else {}
+    f = Forecaster(2, 8, 12, method=method, dim=16, depth=1, **frames, **sizes)
+    f.fit(train, steps=3, batch_size=8, progress=False)
+    return f
+
+
 @pytest.mark.parametrize("method", ["sfm", "dense"])
 def test_heading_frame_forecasts_turn_with_the_observed_prefix(lasa_windows, tmp_path, method):
     train, test = lasa_windows
-    sizes = dict(num_atoms=8, max_atom_len=4) if method == "sfm" else {}
-    f = Forecaster(2, 8, 12, method=method, heading=True, dim=16, depth=1, **sizes)
-    f.fit(train, steps=3, batch_size=8, progress=False)
+    f = tiny_fitted(train, method, heading=True)
     y, _, context = f.encode(test[:4])
     motion = y[:, :, 1:8].sum(-1)  # displacement frame: x_anchor - x_first
     assert bool((motion[:, 0] > 0).all()) and float(motion[:, 1].abs().max()) < 1e-4  # along the first axis
@@ -159,8 +165,7 @@ def test_heading_frame_forecasts_turn_with_the_observed_prefix(lasa_windows, tmp
 def test_pace_frame_forecasts_scale_with_the_observed_speed(lasa_windows, tmp_path, method):
     train, test = lasa_windows
     sizes = dict(num_atoms=8, max_atom_len=4) if method == "sfm" else {}
-    f = Forecaster(2, 8, 12, method=method, pace=True, dim=16, depth=1, **sizes)
-    f.fit(train, steps=3, batch_size=8, progress=False)
+    f = tiny_fitted(train, method, pace=True)
     torch.testing.assert_close(f.pace_ref, float(pace(train[..., :8]).mean()))
     fast = test[pace(test[..., :8]) >= f.pace_ref][:4]  # scaled by 1.5 or 0.5, still above the floor
     assert len(fast) == 4
