@@ -37,6 +37,7 @@ from torch import Tensor
 from tqdm.auto import tqdm
 
 from lerobot_sfm.forecast import KEEP, PACE_FLOOR, Forecaster, constant_velocity
+from lerobot_sfm.frames import pace
 from lerobot_sfm.metrics import distinct_samples, fde_ade_ratio, min_ade, min_fde
 
 REPO = Path(__file__).resolve().parents[1]
@@ -196,7 +197,7 @@ def subsample(windows: Tensor, limit: int | None) -> Tensor:
 
 def mean_step(windows: Tensor) -> float:
     """Mean distance between consecutive frames over every window: the walkers' speed per frame."""
-    return float(windows.diff(dim=-1).norm(dim=1).mean())
+    return float(pace(windows).mean())  # every window has the same length: the mean of their paces
 
 
 # --------------------------------------------------------------------------------------------- methods

@@ -187,12 +187,12 @@ def test_pace_frame_forecasts_scale_with_the_observed_speed(lasa_windows, tmp_pa
     f.save(tmp_path / "f.pt")
     loaded, _ = Forecaster.load(tmp_path / "f.pt")
     assert loaded.pace and loaded.pace_ref == f.pace_ref and loaded.pace_floor == PACE_FLOOR
+    torch.testing.assert_close(loaded.predict(fast[..., :8], 3, deterministic=True), plain)
     ceiling = Forecaster(2, 8, 12, method=method, pace=True, pace_floor=1.0, dim=16, depth=1, **sizes)
     ceiling.pace_ref = f.pace_ref  # only the windows faster than the training mean are scaled
     torch.testing.assert_close(ceiling.canonical(still[..., :8])[1], torch.ones(4))
     with pytest.raises(ValueError, match="pace_floor must be > 0"):
         Forecaster(2, 8, 12, pace=True, pace_floor=0.0)
-    torch.testing.assert_close(loaded.predict(fast[..., :8], 3, deterministic=True), plain)
     with pytest.raises(ValueError, match="use one of the two"):
         f.fit(train, steps=1, progress=False, speed_range=(0.5, 2.0))
     with pytest.raises(ValueError, match="reference pace is unknown"):
