@@ -4,6 +4,7 @@ and the moving average of weights a policy can sample with."""
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Callable
 
 import torch
@@ -11,6 +12,27 @@ from torch import Tensor, nn
 from tqdm.auto import tqdm
 
 LossFn = Callable[[int], tuple[Tensor, dict[str, Tensor]]]
+# fit() warns when the loss of its last steps is this many times the lowest it reached: a run that
+# has diverged (its placement encoder, for instance, can collapse into many poor events and not
+# recover) still ends with weights, and those are worse than the run's own best.
+DIVERGED = 1.5
+
+
+def loss_rise(history: list[dict[str, float]], window: int = 100) -> tuple[float, float, int]:
+    """``(last, best, best_end)``: the mean loss over the last ``window`` steps of ``fit``'s history,
+    the lowest mean over any ``window`` consecutive steps, and the step that lowest window ends at.
+
+    Single steps are too noisy to compare (one batch); means over a window are not."""
+    losses = [row["loss"] for row in history]
+    window = max(1, min(window, len(losses)))
+    total = sum(losses[:window])
+    best, best_end = total, window - 1
+    for end in range(window, len(losses)):
+        total += losses[end] - losses[end - window]
+        if total < best:
+            best, best_end = total, end
+    last = sum(losses[-window:])
+    return last / window, best / window, best_end
 
 
 def ema_decay_at(updates: int, max_decay: float, power: float = 0.75) -> float:
@@ -76,4 +98,14 @@ def fit(
         if step % 20 == 0:
             bar.set_postfix(loss=f"{row['loss']:.4f}", rec=f"{row.get('psi_rec', float('nan')):.4f}")
     module.eval()
+    window = min(100, steps // 10)  # short runs are too noisy to tell
+    last, best, best_end = loss_rise(history, window) if window >= 10 else (0.0, 0.0, 0)
+    if best > 0 and last > DIVERGED * best:
+        warnings.warn(
+            f"{desc}: the training loss rose from {best:.4g} (mean of the steps up to {best_end}) to "
+            f"{last:.4g} over the last steps: the run diverged and its final weights are worse than "
+            f"they were; train again with a lower learning rate (now {lr:g})",
+            RuntimeWarning,
+            stacklevel=2,
+        )
     return history

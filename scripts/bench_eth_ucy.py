@@ -39,6 +39,7 @@ from tqdm.auto import tqdm
 from lerobot_sfm.forecast import KEEP, PACE_FLOOR, Forecaster, constant_velocity
 from lerobot_sfm.frames import pace
 from lerobot_sfm.metrics import distinct_samples, fde_ade_ratio, min_ade, min_fde
+from lerobot_sfm.train import loss_rise
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -394,10 +395,14 @@ def evaluate_method(
                 rotate=cfg.get("rotate", False),
                 speed_range=cfg.get("speed_range"),
             )
+            last, best, _ = loss_rise(history)
             fitted = {
                 "train_s": time.perf_counter() - start,
                 "first_loss": history[0]["loss"],
                 "final_loss": history[-1]["loss"],
+                # means over 100 steps: a last mean far above the best says the run diverged
+                "last_loss_mean": last,
+                "best_loss_mean": best,
             }
             if saved_model is not None:
                 forecaster.save(saved_model[0], training=saved_model[1], **fitted)
@@ -470,7 +475,8 @@ def load_fitted(saved_model: tuple[Path, dict] | None) -> tuple[Forecaster | Non
     forecaster, extra = Forecaster.load(saved_model[0])
     if extra.get("training") != saved_model[1]:
         return None, {}
-    return forecaster, {k: extra[k] for k in ("train_s", "first_loss", "final_loss")}
+    kept = ("train_s", "first_loss", "final_loss", "last_loss_mean", "best_loss_mean")
+    return forecaster, {k: extra[k] for k in kept if k in extra}  # older files lack the means
 
 
 # --------------------------------------------------------------------------------------------- output
