@@ -415,13 +415,19 @@ def plot_saved(source: str | Path | dict, path: str | Path, max_panels: int = 6)
 
 
 def plot_losses(
-    history: list[dict[str, float]], path: str | Path, keys: tuple[str, ...] = ("loss", "psi_rec", "flow")
+    history: list[dict[str, float]],
+    path: str | Path,
+    keys: tuple[str, ...] = ("loss", "psi_rec", "flow"),
+    smooth: int = 1,
 ) -> Path:
-    """Training curves of the given loss parts."""
+    """Training curves of the given loss parts (those the history has), each a running mean over
+    ``smooth`` steps: one batch's loss is noisy, and a run that diverges shows as a step up."""
     fig, ax = plt.subplots(figsize=(5, 3))
-    for k in keys:
-        ax.plot([h[k] for h in history], label=k, lw=1)
+    window = np.ones(max(1, min(smooth, len(history)))) / max(1, min(smooth, len(history)))
+    for k in (k for k in keys if k in history[0]):
+        curve = np.convolve([h[k] for h in history], window, mode="valid")
+        ax.plot(np.arange(len(curve)) + len(window) - 1, curve, label=k, lw=1)
     ax.set_yscale("log")
-    ax.set_xlabel("step")
+    ax.set_xlabel("step" if smooth <= 1 else f"step (mean of the last {len(window)})")
     ax.legend(fontsize=7)
     return _save(fig, path)

@@ -406,6 +406,7 @@ def evaluate_method(
             }
             if saved_model is not None:
                 forecaster.save(saved_model[0], training=saved_model[1], **fitted)
+                save_history(history, saved_model[0])
         else:
             print(f"[{label}] re-scoring the model saved in {saved_model[0]}", flush=True)
         row.update(fitted)
@@ -466,6 +467,16 @@ def evaluate_method(
         row.update(composition_ade=float(a.mean()), composition_fde=float(f.mean()))
     row["fde_ade"] = fde_ade_ratio(row["fde"], row["ade"])
     return row
+
+
+def save_history(history: list[dict[str, float]], model_path: Path) -> None:
+    """The training's per-step losses beside its model (``<stem>.history.json``) and their curves
+    (``<stem>.losses.png``, running means over 100 steps), to see whether and where a run diverged."""
+    from lerobot_sfm import viz
+
+    model_path.with_suffix(".history.json").write_text(json.dumps(history) + "\n")
+    keys = ("loss", "psi_rec", "psi_flow", "flow", "residual", "endpoint")
+    viz.plot_losses(history, model_path.with_suffix(".losses.png"), keys=keys, smooth=100)
 
 
 def load_fitted(saved_model: tuple[Path, dict] | None) -> tuple[Forecaster | None, dict]:

@@ -16,6 +16,7 @@ import torch
 
 from lerobot_sfm.dense import DenseFlowConfig, DenseFlowModel
 from lerobot_sfm.forecast import PACE_FLOOR, Forecaster, first_distinct, representative_samples
+from lerobot_sfm.train import loss_rise
 
 REPO = Path(__file__).resolve().parents[1]
 C, L, OBS = 2, 20, 8
@@ -358,6 +359,12 @@ def test_bench_rescores_saved_models_when_only_the_sampling_changes(shared_data,
     out, args = tmp_path / "b2", ["--root", str(shared_data / "eth_ucy"), "--scenes", "eth", "--reuse"]
     first, _ = run_script("bench_eth_ucy.py", out, *args)
     assert sorted(p.name for p in (out / "models").glob("*.pt")) == ["eth__dense.pt", "eth__sfm.pt"]
+    fitted = [r for r in first["results"] if r["method"] != "constant velocity"]
+    for row in fitted:  # each fit's losses beside its model, and their curves
+        history = json.loads((out / "models" / f"eth__{row['method']}.history.json").read_text())
+        assert len(history) == 3 and history[0]["loss"] == row["first_loss"]
+        assert (row["last_loss_mean"], row["best_loss_mean"]) == loss_rise(history)[:2]
+        assert (out / "models" / f"eth__{row['method']}.losses.png").stat().st_size > 0
     printed = []
     second, _ = run_script("bench_eth_ucy.py", out, *args, "--temperature", "1.0", "1.5", stdout=printed)
     assert printed[0].count("re-scoring the model saved in") == 2
