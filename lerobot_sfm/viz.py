@@ -423,11 +423,11 @@ def plot_losses(
     """Training curves of the given loss parts (those the history has), each a running mean over
     ``smooth`` steps: one batch's loss is noisy, and a run that diverges shows as a step up."""
     fig, ax = plt.subplots(figsize=(5, 3))
-    window = np.ones(max(1, min(smooth, len(history)))) / max(1, min(smooth, len(history)))
+    n = max(1, min(smooth, len(history)))
     for k in (k for k in keys if k in history[0]):
-        curve = np.convolve([h[k] for h in history], window, mode="valid")
-        ax.plot(np.arange(len(curve)) + len(window) - 1, curve, label=k, lw=1)
+        curve = np.convolve([h[k] for h in history], np.ones(n) / n, mode="valid")
+        ax.plot(np.arange(n - 1, len(history)), curve, label=k, lw=1)
     ax.set_yscale("log")
-    ax.set_xlabel("step" if smooth <= 1 else f"step (mean of the last {len(window)})")
+    ax.set_xlabel("step" if n == 1 else f"step (mean of the last {n})")
     ax.legend(fontsize=7)
     return _save(fig, path)
