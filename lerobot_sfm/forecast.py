@@ -12,6 +12,7 @@ so the benchmarks compare the two on equal terms.
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import asdict, fields
 from pathlib import Path
 
@@ -22,7 +23,7 @@ from .dense import DenseFlowConfig, DenseFlowModel
 from .frames import check_frame, frame_scale, from_frame, heading_angle, pace, rotate_plane, to_frame
 from .metrics import ade, fde, repeated_samples
 from .model import SFMModel, SFMModelConfig, check_finite
-from .train import fit
+from .train import diverged, fit
 
 METHODS = ("sfm", "dense")
 # With ``pace``, a walker standing still would have its jitter blown up to a full walk; windows
@@ -234,6 +235,7 @@ class Forecaster:
         progress: bool = True,
         rotate: bool = False,
         speed_range: tuple[float, float] | None = None,
+        retries: int = 0,
     ) -> list[dict[str, float]]:
         """Fit the dictionary and the flow jointly on physical windows ``(N, C, T_obs + T_pred)``.
 
@@ -247,7 +249,15 @@ class Forecaster:
         step; measured there on ETH, ``docs/benchmarks.md``: no help to sfm). Both augmentations
         draw from their own streams, so the windows of every batch are those of a run without them.
         With ``pace`` the reference pace is measured here too, on the observed prefixes.
+        ``retries``: where a run diverges (:func:`lerobot_sfm.train.diverged`; sfm's placement
+        encoder can collapse into many poor events mid-run and not recover), train again from the
+        same start at half the learning rate, up to that many times. A retry is the run a fresh
+        forecaster would make at that rate, and the history returned is the last run's (its ``lr``
+        says the rate).
         """
+        if retries < 0:
+            raise ValueError(f"retries must be >= 0, got {retries}")
+        start = {k: v.clone() for k, v in self.model.state_dict().items()} if retries else None
         self._check(windows, self.obs_len + self.pred_len, "training windows")
         if rotate and self.config.channels < 2:
             raise ValueError(f"rotate needs at least 2 coordinates (a plane), got {self.config.channels}")
@@ -291,7 +301,19 @@ class Forecaster:
                 y_aug = y_aug * factor[:, None, None]
             return self.model.loss(y_aug, valid[idx], self.context(y_aug[..., : self.obs_len]))
 
-        return fit(self.model, loss_fn, steps, lr=lr, progress=progress, desc=self.method)
+        history = fit(
+            self.model, loss_fn, steps, lr=lr, progress=progress, desc=self.method, warn_diverged=not retries
+        )
+        message = diverged(history) if retries else None
+        if message is None:
+            return history
+        warnings.warn(
+            f"{self.method}: {message}; training again from the same start at lr {lr / 2:g}",
+            RuntimeWarning,
+            stacklevel=2,
+        )
+        self.model.load_state_dict(start)
+        return self.fit(windows, steps, batch_size, lr / 2, seed, progress, rotate, speed_range, retries - 1)
 
     @torch.no_grad()
     def predict(

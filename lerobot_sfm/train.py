@@ -66,10 +66,13 @@ def fit(
     clip: float = 1.0,
     progress: bool = True,
     desc: str = "train",
+    warn_diverged: bool = True,
 ) -> list[dict[str, float]]:
     """Minimise ``loss_fn(step)`` (a per-sample loss and its parts) for ``steps`` steps.
 
-    Returns one dict per step with the mean loss and parts, for plots and tests.
+    Returns one dict per step with the mean loss, its parts and the step's learning rate (``lr``),
+    for plots and tests. Warns where the run diverged (:func:`diverged`), unless ``warn_diverged``
+    is off (a caller that trains again instead).
     """
     if steps < 1:
         raise ValueError(f"steps must be >= 1, got {steps}")
@@ -91,21 +94,33 @@ def fit(
         opt.zero_grad(set_to_none=True)
         loss.backward()
         nn.utils.clip_grad_norm_(module.parameters(), clip)
+        rate = opt.param_groups[0]["lr"]
         opt.step()
         sched.step()
         row = {"loss": float(loss.detach())} | {k: float(v.detach().mean()) for k, v in parts.items()}
+        row["lr"] = rate
         history.append(row)
         if step % 20 == 0:
             bar.set_postfix(loss=f"{row['loss']:.4f}", rec=f"{row.get('psi_rec', float('nan')):.4f}")
     module.eval()
-    window = min(100, steps // 10)  # short runs are too noisy to tell
-    last, best, best_end = loss_rise(history, window) if window >= 10 else (0.0, 0.0, 0)
-    if best > 0 and last > DIVERGED * best:
+    message = diverged(history)
+    if message and warn_diverged:
         warnings.warn(
-            f"{desc}: the training loss rose from {best:.4g} (mean of the steps up to {best_end}) to "
-            f"{last:.4g} over the last steps: the run diverged and its final weights are worse than "
-            f"they were; train again with a lower learning rate (now {lr:g})",
+            f"{desc}: {message}: its final weights are worse than they were; train again with a lower "
+            f"learning rate (now {lr:g})",
             RuntimeWarning,
             stacklevel=2,
         )
     return history
+
+
+def diverged(history: list[dict[str, float]]) -> str | None:
+    """What says that the run of ``history`` diverged (its last 100-step mean loss over
+    :data:`DIVERGED` times its best), or None. Runs under 100 steps are too noisy to tell."""
+    window = min(100, len(history) // 10)
+    if window < 10:
+        return None
+    last, best, best_end = loss_rise(history, window)
+    if best > 0 and last > DIVERGED * best:
+        return f"the training loss rose from {best:.4g} (mean of the steps up to {best_end}) to {last:.4g}"
+    return None

@@ -57,6 +57,13 @@ def add_common_args(p: argparse.ArgumentParser, default_steps: int = 3000) -> No
     )
     p.add_argument("--batch-size", type=int, default=64)
     p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument(
+        "--retries",
+        type=int,
+        default=0,
+        help="where a model's training diverges (lerobot_sfm.train.diverged), train it again from the same "
+        "start at half the learning rate, up to this many times (Forecaster.fit(retries=...))",
+    )
     p.add_argument("--samples", type=int, default=20, help="K of best-of-K")
     p.add_argument("--frame", default="displacement", choices=("displacement", "position"))
     p.add_argument("--dim", type=int, default=None, help="flow transformer width (sfm and dense)")
@@ -185,6 +192,8 @@ def settings(args: argparse.Namespace) -> dict:
         cfg["pace"] = True
         if args.pace != PACE_FLOOR:
             cfg["pace_floor"] = args.pace
+    if args.retries:  # as above
+        cfg["retries"] = args.retries
     return cfg
 
 
@@ -394,6 +403,7 @@ def evaluate_method(
                 progress=progress,
                 rotate=cfg.get("rotate", False),
                 speed_range=cfg.get("speed_range"),
+                retries=cfg.get("retries", 0),
             )
             last, best, _ = loss_rise(history)
             fitted = {
@@ -403,6 +413,7 @@ def evaluate_method(
                 # means over 100 steps: a last mean far above the best says the run diverged
                 "last_loss_mean": last,
                 "best_loss_mean": best,
+                "trained_lr": max(step["lr"] for step in history),  # below --lr where a retry trained it
             }
             if saved_model is not None:
                 forecaster.save(saved_model[0], training=saved_model[1], **fitted)
@@ -486,7 +497,7 @@ def load_fitted(saved_model: tuple[Path, dict] | None) -> tuple[Forecaster | Non
     forecaster, extra = Forecaster.load(saved_model[0])
     if extra.get("training") != saved_model[1]:
         return None, {}
-    kept = ("train_s", "first_loss", "final_loss", "last_loss_mean", "best_loss_mean")
+    kept = ("train_s", "first_loss", "final_loss", "last_loss_mean", "best_loss_mean", "trained_lr")
     return forecaster, {k: extra[k] for k in kept if k in extra}  # older files lack the means
 
 

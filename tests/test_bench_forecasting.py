@@ -364,6 +364,7 @@ def test_bench_rescores_saved_models_when_only_the_sampling_changes(shared_data,
         history = json.loads((out / "models" / f"eth__{row['method']}.history.json").read_text())
         assert len(history) == 3 and history[0]["loss"] == row["first_loss"]
         assert (row["last_loss_mean"], row["best_loss_mean"]) == loss_rise(history)[:2]
+        assert row["trained_lr"] == 1e-3  # the smoke run's 3 steps cannot tell a divergence: no retry
         assert (out / "models" / f"eth__{row['method']}.losses.png").stat().st_size > 0
     printed = []
     second, _ = run_script("bench_eth_ucy.py", out, *args, "--temperature", "1.0", "1.5", stdout=printed)
@@ -411,10 +412,11 @@ def test_bench_frame_options_reach_the_saved_models(shared_data, tmp_path):
         loaded, extra = Forecaster.load(out / "models" / f"eth__{method}.pt")
         assert loaded.heading and loaded.pace and loaded.pace_ref > 0 and loaded.pace_floor == PACE_FLOOR
         assert extra["training"]["cfg"]["pace"] is True and "pace_floor" not in extra["training"]["cfg"]
-    run_script("bench_eth_ucy.py", tmp_path / "floor", *args, "--pace", "1.0")
+    run_script("bench_eth_ucy.py", tmp_path / "floor", *args, "--pace", "1.0", "--retries", "1")
     for method in ("sfm", "dense"):
         loaded, extra = Forecaster.load(tmp_path / "floor" / "models" / f"eth__{method}.pt")
         assert loaded.pace and not loaded.heading and loaded.pace_floor == 1.0
+        assert extra["training"]["cfg"]["retries"] == 1
 
 
 @pytest.fixture(scope="module")

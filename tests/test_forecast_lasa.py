@@ -220,3 +220,46 @@ def test_saved_forecaster_loads_back_with_the_same_forecasts(lasa_windows, tmp_p
     (tmp_path / "cut.pt").write_bytes(data[: len(data) // 2])
     with pytest.raises(ValueError, match="truncated"):
         Forecaster.load(tmp_path / "cut.pt")
+
+
+def test_a_diverged_fit_trains_again_at_half_the_rate_from_the_same_start(lasa_windows, monkeypatch):
+    """fit(retries=1): a run whose loss ends far above its best is trained again at half the rate, and
+    the retry is exactly the run a fresh forecaster makes at that rate."""
+    import lerobot_sfm.forecast as forecast
+
+    train = lasa_windows[0]
+    real_fit, rates = forecast.fit, []
+
+    def first_run_rises(module, loss_fn, steps, **options):  # the first of each forecaster's runs
+        rates.append(options["lr"])
+        first = len(rates) in (1, 3)
+
+        def loss(step):  # a constant added late: the same gradients, a loss that ends far above its best
+            value, parts = loss_fn(step)
+            return value + (10.0 if first and step >= steps // 2 else 0.0), parts
+
+        return real_fit(module, loss, steps, **options)
+
+    def forecaster():
+        torch.manual_seed(0)
+        return Forecaster(2, 8, 12, dim=16, depth=1, num_atoms=8, max_atom_len=4)
+
+    monkeypatch.setattr(forecast, "fit", first_run_rises)
+    retried = forecaster()
+    with pytest.warns(
+        RuntimeWarning, match=r"sfm: the training loss rose .* again from the same start at lr 0\.005"
+    ):
+        history = retried.fit(train, steps=200, batch_size=8, lr=0.01, progress=False, retries=1)
+    assert rates == [0.01, 0.005] and max(row["lr"] for row in history) == 0.005
+    with pytest.warns(RuntimeWarning, match=r"lower learning rate \(now 0\.01\)"):  # no retries: a warning
+        forecaster().fit(train, steps=200, batch_size=8, lr=0.01, progress=False)
+    assert rates == [0.01, 0.005, 0.01]
+    monkeypatch.undo()
+    fresh = forecaster()
+    fresh.fit(train, steps=200, batch_size=8, lr=0.005, progress=False)
+    for (name, a), b in zip(
+        retried.model.state_dict().items(), fresh.model.state_dict().values(), strict=True
+    ):
+        assert torch.equal(a, b), name
+    with pytest.raises(ValueError, match="retries must be >= 0"):
+        fresh.fit(train, steps=3, progress=False, retries=-1)
