@@ -119,7 +119,9 @@ class Forecaster:
             units of the walker's own speed: one atom serves a slow and a fast walker, and a test
             scene whose walkers are faster than any training scene's (B2's ETH) is not out of range.
             Measured on B2: sfm's ETH and HOTEL forecasts improve (-23 % and -11 % minADE) and its
-            ZARA ones get worse, the average about level; hence off.
+            ZARA1 ones get worse (ZARA2's too, but only through a training that diverged: with
+            ``fit(retries=1)`` the B2 average improves, 0.360/0.635 to 0.341/0.587 m). Off by
+            default: it pays where the test walkers' speeds differ from the training walkers'.
         pace_floor: the least factor ``pace`` divides by (default :data:`PACE_FLOOR`); 1 scales
             only the windows faster than the training mean, and leaves the slower ones as they are.
         model: overrides of :class:`SFMModelConfig` fields (``num_atoms``, ``max_atom_len``, ...),
