@@ -103,8 +103,8 @@ def fit(
         if step % 20 == 0:
             bar.set_postfix(loss=f"{row['loss']:.4f}", rec=f"{row.get('psi_rec', float('nan')):.4f}")
     module.eval()
-    message = diverged(history)
-    if message and warn_diverged:
+    message = diverged(history) if warn_diverged else None  # a caller that retries checks it itself
+    if message:
         warnings.warn(
             f"{desc}: {message}: its final weights are worse than they were; train again with a lower "
             f"learning rate (now {lr:g})",
