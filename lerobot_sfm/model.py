@@ -37,12 +37,15 @@ from .placement import (
     gate,
     one_per_onset,
     straight_through_bernoulli,
+    straight_through_categorical,
     synthesize,
     tile,
+    with_no_onset,
 )
 from .primitives import PrimitiveDictionary
 
 PLACEMENTS = ("encoder", "table", "tiling")
+ONSET_DRAWS = {"bernoulli": straight_through_bernoulli, "categorical": straight_through_categorical}
 FLOW_OUTPUTS = ("velocity", "posterior", "endpoint")
 # smallest 1 - t by which an endpoint-parameterised velocity (E[R | Z_t] - Z_t) / (1 - t) is divided:
 # the loss stays bounded near t = 1 (as in Li & He 2025), and Euler (t <= 1 - 1/steps) never reaches it
@@ -65,6 +68,13 @@ class SFMModelConfig:
             streams), ``"table"`` (per-trajectory logits, the paper's) or ``"tiling"`` (no
             parameters: the exact least-energy chain of atoms by dynamic programming,
             :func:`lerobot_sfm.placement.tile`; the atoms then learn as in k-means).
+        onset_draw: how the encoder's and the table's logits become events in training.
+            ``"bernoulli"``: a coin per atom and step (:func:`lerobot_sfm.placement.straight_through_bernoulli`),
+            of which the most probable fired atom is kept at each step. ``"categorical"``: one draw
+            per step among the atoms and "no onset"
+            (:func:`lerobot_sfm.placement.straight_through_categorical`), so an atom's gradient reads
+            "start this atom instead of the others" rather than "start one more". Both give the same
+            events at ``sample=False``. Ignored by the tiling.
         num_trajectories: rows of the table when ``placement="table"``.
         encoder_hidden: width of the placement encoder.
         init_rate: starting onset probability per step.
@@ -127,6 +137,7 @@ class SFMModelConfig:
     alpha: float = 4.0
     use_length_mask: bool = True
     placement: str = "encoder"
+    onset_draw: str = "bernoulli"
     num_trajectories: int = 0
     encoder_hidden: int = 64
     init_rate: float = 0.1
@@ -169,6 +180,8 @@ class SFMModelConfig:
             )
         if self.placement not in PLACEMENTS:
             raise ValueError(f"placement must be one of {PLACEMENTS}, got {self.placement!r}")
+        if self.onset_draw not in ONSET_DRAWS:
+            raise ValueError(f"onset_draw must be one of {tuple(ONSET_DRAWS)}, got {self.onset_draw!r}")
         if self.placement == "table" and self.num_trajectories < 1:
             raise ValueError("placement='table' needs num_trajectories (the table's row count)")
         if self.sampler not in ("euler", "heun"):
@@ -210,11 +223,6 @@ def check_finite(name: str, value: Tensor) -> None:
     if not torch.isfinite(value).all():
         bad = (~torch.isfinite(value)).nonzero()[0].tolist()
         raise ValueError(f"{name} holds NaN or inf (first at index {bad}); clean or drop those samples")
-
-
-def with_no_onset(logits: Tensor) -> Tensor:
-    """``(B, M, L)`` onset logits to ``(B, M + 1, L)``: the ``M`` atoms, then "no onset" at logit 0."""
-    return torch.cat([logits, torch.zeros_like(logits[:, :1])], 1)
 
 
 def onset_posterior(logits: Tensor) -> Tensor:
@@ -522,7 +530,7 @@ class SFMModel(nn.Module):
             return tile(x, valid, d.effective_atoms(), d.integer_widths(), e.sparse, weights, e.geo)
         sample = self.training if sample is None else sample
         logits = self.placement_logits(x, valid, index)
-        events = straight_through_bernoulli(logits, sample=sample) * self.onset_mask(valid)
+        events = ONSET_DRAWS[c.onset_draw](logits, sample=sample) * self.onset_mask(valid)
         return one_per_onset(events, logits)
 
     def compose(self, events: Tensor) -> tuple[Tensor, Tensor]:

@@ -40,6 +40,33 @@ def straight_through_bernoulli(logits: Tensor, sample: bool = True, generator=No
     return b + (q - q.detach())  # parenthesised: exactly b in the forward pass
 
 
+def with_no_onset(logits: Tensor) -> Tensor:
+    """``(B, M, L)`` onset logits to ``(B, M + 1, L)``: the ``M`` atoms, then "no onset" at logit 0."""
+    return torch.cat([logits, torch.zeros_like(logits[:, :1])], 1)
+
+
+def straight_through_categorical(logits: Tensor, sample: bool = True, generator=None) -> Tensor:
+    """At most one onset per step: one draw per step among "atom ``j`` starts here" (logit ``l_j``)
+    and "no onset" (logit 0), with the straight-through estimator.
+
+    ``c ~ Categorical(softmax([l, 0]))``, ``r = onehot(c) + p - stopgrad(p)`` with ``p`` the atom rows
+    of that softmax. Against :func:`straight_through_bernoulli` (a coin per atom, of which
+    :func:`one_per_onset` keeps the most probable), an atom's gradient here moves probability away
+    from the other atoms at its step: it says "start this atom instead", not "start one more".
+    ``sample=False`` takes the most probable choice: an event exactly where the largest logit is
+    above 0, the same events as the Bernoulli's ``q > 0.5`` after :func:`one_per_onset`.
+    """
+    full = with_no_onset(logits).softmax(1)  # (B, M + 1, L)
+    if sample:
+        u = torch.rand(full[:, :1].shape, generator=generator, device=full.device, dtype=full.dtype)
+        choice = (full.detach().cumsum(1) < u).sum(1, keepdim=True).clamp(max=full.shape[1] - 1)
+    else:
+        choice = full.detach().argmax(1, keepdim=True)
+    hard = torch.zeros_like(full).scatter_(1, choice, 1.0)[:, :-1]
+    p = full[:, :-1]
+    return hard + (p - p.detach())
+
+
 def binarize(placement: Tensor) -> Tensor:
     """Events of a real-valued placement: forward ``R > 0.5``, backward through ``clamp(R, 0, 1)``.
 

@@ -85,6 +85,12 @@ def add_common_args(p: argparse.ArgumentParser, default_steps: int = 3000) -> No
         help="how sfm's dictionary side infers placements (SFMModelConfig.placement)",
     )
     p.add_argument(
+        "--onset-draw",
+        default="bernoulli",
+        choices=("bernoulli", "categorical"),
+        help="how sfm's placement encoder draws events in training (SFMModelConfig.onset_draw)",
+    )
+    p.add_argument(
         "--rotate",
         action="store_true",
         help="sfm and dense train on windows turned by random angles in the x-y plane (augmentation)",
@@ -179,6 +185,8 @@ def settings(args: argparse.Namespace) -> dict:
             sfm[flag] = True
     if args.placement != "encoder":
         sfm["placement"] = args.placement
+    if args.onset_draw != "bernoulli":
+        sfm["onset_draw"] = args.onset_draw
     steps = args.steps if args.steps is not None else steps
     batch = min(args.batch_size, 16) if args.smoke else args.batch_size
     cfg = {"steps": steps, "batch_size": batch, "lr": args.lr, "frame": args.frame, "net": net, "sfm": sfm}

@@ -412,11 +412,17 @@ def test_bench_frame_options_reach_the_saved_models(shared_data, tmp_path):
         loaded, extra = Forecaster.load(out / "models" / f"eth__{method}.pt")
         assert loaded.heading and loaded.pace and loaded.pace_ref > 0 and loaded.pace_floor == PACE_FLOOR
         assert extra["training"]["cfg"]["pace"] is True and "pace_floor" not in extra["training"]["cfg"]
-    run_script("bench_eth_ucy.py", tmp_path / "floor", *args, "--pace", "1.0", "--retries", "1")
+    more = ("--pace", "1.0", "--retries", "1", "--onset-draw", "categorical")
+    run_script("bench_eth_ucy.py", tmp_path / "floor", *args, *more)
     for method in ("sfm", "dense"):
         loaded, extra = Forecaster.load(tmp_path / "floor" / "models" / f"eth__{method}.pt")
         assert loaded.pace and not loaded.heading and loaded.pace_floor == 1.0
         assert extra["training"]["cfg"]["retries"] == 1
+    drawn = {run: Forecaster.load(tmp_path / run / "models" / "eth__sfm.pt")[0] for run in ("b2", "floor")}
+    assert {run: f.model.config.onset_draw for run, f in drawn.items()} == {
+        "b2": "bernoulli",
+        "floor": "categorical",
+    }
 
 
 @pytest.fixture(scope="module")

@@ -184,3 +184,40 @@ def test_tiling_recovers_a_composition_of_the_atoms_exactly():
     x_hat = synthesize(gate(events, widths, d.length_masks().detach()), atoms)
     assert torch.allclose(x_hat, x, atol=1e-5)
     assert (events.sum((1, 2)) <= truth.sum((1, 2))).all(), "never more events than needed"
+
+
+def test_categorical_onsets_are_one_draw_per_step_with_softmax_frequencies():
+    from lerobot_sfm.placement import straight_through_categorical, with_no_onset
+
+    logits = torch.tensor([[[1.0, -2.0, 0.5], [0.5, -1.0, 2.0], [-1.0, -3.0, 0.0]]])  # (1, M=3, L=3)
+    probs = with_no_onset(logits).softmax(1)[:, :-1]
+    draws = straight_through_categorical(
+        logits.expand(20000, -1, -1), generator=torch.Generator().manual_seed(0)
+    )
+    assert set(draws.unique().tolist()) <= {0.0, 1.0}
+    assert draws.sum(1).max() == 1  # at most one atom starts at a step
+    torch.testing.assert_close(draws.mean(0, keepdim=True), probs, atol=0.012, rtol=0)
+
+
+def test_categorical_onsets_at_their_mode_are_the_bernoulli_events_kept_one_per_onset():
+    from lerobot_sfm.placement import one_per_onset, straight_through_bernoulli, straight_through_categorical
+
+    logits = 2 * torch.randn(8, 5, 12, generator=torch.Generator().manual_seed(1))
+    modal = straight_through_categorical(logits, sample=False)
+    kept = one_per_onset(straight_through_bernoulli(logits, sample=False), logits)
+    torch.testing.assert_close(modal, kept)
+    assert 0 < modal.sum() < modal[:, 0].numel()  # some steps have an event, some none
+
+
+def test_categorical_gradient_moves_probability_between_the_atoms_of_a_step():
+    """An atom whose onset the loss wants gains probability at the expense of its step's other atoms
+    (the Bernoulli's coins would leave them alone): "start this atom instead"."""
+    from lerobot_sfm.placement import straight_through_bernoulli, straight_through_categorical
+
+    for draw, others_move in ((straight_through_categorical, True), (straight_through_bernoulli, False)):
+        logits = torch.zeros(1, 3, 1, requires_grad=True)
+        (-draw(logits, sample=False)[0, 0, 0]).backward()  # the loss falls as atom 0's onset rises
+        grad = logits.grad[0, :, 0]
+        assert grad[0] < 0
+        assert bool((grad[1:] > 0).all()) == others_move
+        assert others_move or bool((grad[1:] == 0).all())

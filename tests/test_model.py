@@ -32,11 +32,14 @@ def assert_legal_chains(events, widths, lengths):
         assert ends[-1] >= n and starts[-1] < n, "the chain covers exactly the sampled length"
 
 
-def test_joint_loss_sends_finite_nonzero_gradients_everywhere():
+@pytest.mark.parametrize("onset_draw", ["bernoulli", "categorical"])
+def test_joint_loss_sends_finite_nonzero_gradients_everywhere(onset_draw):
     torch.manual_seed(0)
-    model = small_model(init_rate=0.3)
+    model = small_model(init_rate=0.3, onset_draw=onset_draw)
     x, cond = batch()
     model.dictionary.init_from_segments(x)
+    events = model.infer_placement(x).detach()
+    assert events.sum() > 0 and events.sum(1).max() == 1  # training draws, at most one onset a step
     loss, parts = model.loss(x, cond=cond)
     assert loss.shape == (6,) and torch.isfinite(loss).all()
     loss.mean().backward()
@@ -269,6 +272,8 @@ def test_bad_trajectories_raise_value_errors_naming_the_problem(make, match):
 def test_bad_config_and_context_raise_value_errors():
     with pytest.raises(ValueError, match="shorter than the longest atom"):
         SFMModelConfig(channels=2, length=8, max_atom_len=12)
+    with pytest.raises(ValueError, match="onset_draw must be one of"):
+        SFMModelConfig(channels=2, length=16, onset_draw="gumbel")
     for config in (SFMModelConfig, DenseFlowConfig):
         with pytest.raises(ValueError, match="flow_draws must be an integer >= 1"):
             config(channels=2, length=16, flow_draws=0)
