@@ -93,6 +93,7 @@ def test_model_options_reach_the_model():
         context_token=True,
         placement="tiling",
         flow_output="posterior",
+        onset_draw="categorical",
     )
     for kw in (dict(), changed):
         model = make_policy(**kw).model
@@ -101,6 +102,7 @@ def test_model_options_reach_the_model():
             assert getattr(model.config, name) == kw.get(name, False), name
         assert model.config.placement == kw.get("placement", "encoder")
         assert model.config.flow_output == kw.get("flow_output", "velocity")
+        assert model.config.onset_draw == kw.get("onset_draw", "bernoulli")
         assert (model.placement is None) == (kw.get("placement") == "tiling"), "tiling learns no encoder"
 
 
@@ -199,6 +201,7 @@ def test_ema_averages_the_trained_weights_samples_with_them_and_round_trips(tmp_
         (dict(max_atom_len=20), "max_atom_len"),
         (dict(action_frame="x"), "action_frame"),
         (dict(flow_output="x"), "flow_output must be one of"),
+        (dict(onset_draw="x"), "onset_draw must be one of"),
         (dict(flow_output="posterior", sampler="heun"), "sampler='euler' only"),
         (dict(flow_output="endpoint", sampler="heun"), "sampler='euler' only"),
         (dict(placement="table"), "placement"),

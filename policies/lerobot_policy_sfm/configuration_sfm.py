@@ -10,7 +10,7 @@ from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
 from lerobot_sfm.augment import reflection_affine
-from lerobot_sfm.model import FLOW_OUTPUTS, check_flow_draws
+from lerobot_sfm.model import FLOW_OUTPUTS, ONSET_DRAWS, check_flow_draws
 
 ACTION_FRAMES = ("relative", "displacement", "absolute")
 PLACEMENTS = ("encoder", "tiling")
@@ -43,9 +43,13 @@ class SFMConfig(PreTrainedConfig):
         heads: attention heads (must divide ``dim``). Default 4.
         context_hidden: width of the context encoder MLP. Default 256.
         placement: how the dictionary side explains a demonstrated chunk (``SFMModelConfig.placement``):
-            ``"encoder"``, amortized onset logits with straight-through Bernoulli onsets; ``"tiling"``,
+            ``"encoder"``, amortized onset logits with straight-through onsets (``onset_draw``); ``"tiling"``,
             no parameters, the exact least-energy chain of atoms by dynamic programming. Default
             ``"encoder"``.
+        onset_draw: with ``placement="encoder"``, how its logits become events in training
+            (``SFMModelConfig.onset_draw``): ``"bernoulli"``, a coin per atom and step, the most
+            probable fired atom kept; ``"categorical"``, one draw per step among the atoms and "no
+            onset", so an atom's gradient reads "start this atom instead". Default ``"bernoulli"``.
         energy_sparse: ``lambda_s``, cost per event. Default 1.0.
         energy_prim: ``lambda_p``, cost of an owner change inside a smooth stretch. Default 0.01.
         energy_geo: ``lambda_g``, weight of the event-geometry term. Default 0.01.
@@ -181,6 +185,7 @@ class SFMConfig(PreTrainedConfig):
     heads: int = 4
     context_hidden: int = 256
     placement: str = "encoder"
+    onset_draw: str = "bernoulli"
 
     energy_sparse: float = 1.0
     energy_prim: float = 0.01
@@ -328,6 +333,8 @@ class SFMConfig(PreTrainedConfig):
                 f"placement must be one of {PLACEMENTS}, got {self.placement!r} (a per-trajectory table "
                 f"cannot follow a dataset of chunks)"
             )
+        if self.onset_draw not in ONSET_DRAWS:
+            raise ValueError(f"onset_draw must be one of {tuple(ONSET_DRAWS)}, got {self.onset_draw!r}")
         if self.flow_output not in FLOW_OUTPUTS:
             raise ValueError(f"flow_output must be one of {FLOW_OUTPUTS}, got {self.flow_output!r}")
         if self.flow_output != "velocity" and self.sampler != "euler":

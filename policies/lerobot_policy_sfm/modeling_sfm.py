@@ -113,6 +113,7 @@ class SFMPolicy(PreTrainedPolicy):
                 heads=config.heads,
                 context_hidden=config.context_hidden,
                 placement=config.placement,
+                onset_draw=config.onset_draw,
                 beta=config.beta,
                 p_uncond=config.p_uncond,
                 guidance=config.guidance,
