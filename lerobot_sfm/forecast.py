@@ -124,6 +124,12 @@ class Forecaster:
             default: it pays where the test walkers' speeds differ from the training walkers'.
         pace_floor: the least factor ``pace`` divides by (default :data:`PACE_FLOOR`); 1 scales
             only the windows faster than the training mean, and leaves the slower ones as they are.
+        neighbours: how many other agents' observed prefixes the context also holds (0: none).
+            Every window then comes with ``(K, C, T_obs)`` positions of the agents around it over
+            its observed steps, nearest first, NaN where an agent is absent
+            (:func:`lerobot_sfm.data.eth_ucy.neighbour_prefixes`). They enter the context relative
+            to the window's anchor, in its frame (turned and paced with it), with a flag per step
+            saying who is there: the social context every published ETH/UCY forecaster reads.
         model: overrides of :class:`SFMModelConfig` fields (``num_atoms``, ``max_atom_len``, ...),
             or of :class:`DenseFlowConfig` fields for ``method="dense"``.
     """
@@ -139,6 +145,7 @@ class Forecaster:
         heading: bool = False,
         pace: bool = False,
         pace_floor: float = PACE_FLOOR,
+        neighbours: int = 0,
         **model: object,
     ) -> None:
         check_frame(frame)
@@ -150,6 +157,10 @@ class Forecaster:
             )
         if method not in METHODS:
             raise ValueError(f"unknown method {method!r}: use one of {METHODS}")
+        if not isinstance(neighbours, int) or neighbours < 0:
+            raise ValueError(
+                f"neighbours must be an integer >= 0 (agents in the context), got {neighbours!r}"
+            )
         if obs_len < 2:
             raise ValueError(
                 f"obs_len must be >= 2 (constant velocity and the frames need two points), got {obs_len}"
@@ -157,11 +168,12 @@ class Forecaster:
         self.obs_len, self.pred_len, self.frame, self.scale = obs_len, pred_len, frame, scale
         self.method, self.heading, self.pace, self.pace_floor = method, heading, pace, pace_floor
         self.pace_ref: float | None = None  # the training windows' mean pace, measured by fit()
+        self.neighbours = neighbours
+        self.neighbour_scale: float | None = None  # RMS distance to the neighbours, measured by fit()
         length = obs_len + pred_len
+        cond_dim = channels * obs_len + neighbours * (channels + 1) * obs_len
         if method == "sfm":
-            self.config = SFMModelConfig(
-                channels=channels, length=length, cond_dim=channels * obs_len, **model
-            )
+            self.config = SFMModelConfig(channels=channels, length=length, cond_dim=cond_dim, **model)
             self.model = SFMModel(self.config)
         else:
             allowed = {f.name for f in fields(DenseFlowConfig)} - {"channels", "length", "cond_dim"}
@@ -170,9 +182,7 @@ class Forecaster:
                 raise ValueError(
                     f"method='dense' has no primitives: {unknown} do not apply; it takes {sorted(allowed)}"
                 )
-            self.config = DenseFlowConfig(
-                channels=channels, length=length, cond_dim=channels * obs_len, **model
-            )
+            self.config = DenseFlowConfig(channels=channels, length=length, cond_dim=cond_dim, **model)
             self.model = DenseFlowModel(self.config)
 
     @property
@@ -197,8 +207,15 @@ class Forecaster:
             raise ValueError("the forecaster is not fitted: call fit() first (its reference pace is unknown)")
         return angle, (pace(observed) / self.pace_ref).clamp(min=self.pace_floor)
 
-    def encode(self, windows: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """Physical windows ``(N, C, L)`` to model-frame trajectories, validity and context."""
+    def encode(self, windows: Tensor, neighbours: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
+        """Physical windows ``(N, C, L)`` (and their neighbours' prefixes ``(N, K, C, T_obs)``) to
+        model-frame trajectories, validity and context."""
+        y, valid = self.to_model(windows)
+        around = self.neighbour_frame(neighbours, windows[..., : self.obs_len])
+        return y, valid, self.context(y[..., : self.obs_len], around)
+
+    def to_model(self, windows: Tensor) -> tuple[Tensor, Tensor]:
+        """Physical windows ``(N, C, L)`` to model-frame trajectories and validity."""
         y, valid = to_frame(windows, self.anchor_index, self.frame, self.scale)
         angle, factor = self.canonical(windows[..., : self.obs_len])
         # both frames are linear in the motion about the anchor, so turning and scaling commute with them
@@ -206,7 +223,46 @@ class Forecaster:
             y = rotate_plane(y, -angle)
         if factor is not None:
             y = y / factor[:, None, None]
-        return y, valid, self.context(y[..., : self.obs_len])
+        return y, valid
+
+    def neighbour_frame(
+        self, neighbours: Tensor | None, observed: Tensor, scaled: bool = True
+    ) -> Tensor | None:
+        """Neighbours' prefixes ``(N, K, C, T_obs)`` in the model frame of the windows whose prefixes
+        are ``observed`` ``(N, C, T_obs)``: relative to each anchor, turned and paced with it, over
+        :attr:`neighbour_scale` (unless not ``scaled``); ``neighbours`` slots, NaN where no agent
+        is. ``None`` for a forecaster without neighbours."""
+        if not self.neighbours:
+            return None
+        n, c, t = observed.shape
+        if neighbours is None:
+            raise ValueError(
+                f"this forecaster reads {self.neighbours} neighbours per window: pass neighbours=(N, K, "
+                f"{c}, {t}) prefixes of the agents around each window (NaN where absent; "
+                "lerobot_sfm.data.eth_ucy.neighbour_prefixes)"
+            )
+        if neighbours.dim() != 4 or neighbours.shape[0] != n or neighbours.shape[2:] != (c, t):
+            raise ValueError(
+                f"neighbours must be (N, K, C, T_obs) = ({n}, K, {c}, {t}), got {tuple(neighbours.shape)}"
+            )
+        if torch.isinf(neighbours).any():
+            raise ValueError("neighbours hold inf: mark an absent agent with NaN, not inf")
+        k = self.neighbours
+        angle, factor = self.canonical(observed)
+        rel = neighbours[:, :k] - observed[:, None, :, -1:]
+        if rel.shape[1] < k:  # fewer given than the context holds: the rest are absent
+            rel = torch.cat([rel, rel.new_full((n, k - rel.shape[1], c, t), float("nan"))], 1)
+        if angle is not None:
+            rel = rotate_plane(rel.flatten(0, 1), -angle.repeat_interleave(k)).view(n, k, c, t)
+        if factor is not None:
+            rel = rel / factor[:, None, None, None]
+        if not scaled:
+            return rel
+        if self.neighbour_scale is None:
+            raise ValueError(
+                "the forecaster is not fitted: call fit() first (its neighbour scale is unknown)"
+            )
+        return rel / self.neighbour_scale
 
     def to_world(self, y: Tensor, observed: Tensor) -> Tensor:
         """Model-frame trajectories ``(B, S, C, L)`` of the prefixes ``observed`` ``(B, C, T_obs)`` back
@@ -220,12 +276,19 @@ class Forecaster:
         anchor = observed[..., -1][:, None].expand(-1, y.shape[1], -1)
         return from_frame(y, anchor, self.anchor_index, self.frame, self.scale)
 
-    def context(self, observed_frame: Tensor) -> Tensor:
-        """``(B, C*T_obs)`` context from the observed prefix in the model frame."""
+    def context(self, observed_frame: Tensor, around: Tensor | None = None) -> Tensor:
+        """``(B, cond_dim)`` context from the observed prefix in the model frame, then (with
+        neighbours) their model-frame prefixes ``around`` (:meth:`around`, 0 where absent) and
+        whether each is there at each step."""
         if self.frame == "displacement":
             observed_frame = observed_frame.clone()
             observed_frame[..., 0] = 0  # the first step has no predecessor
-        return observed_frame.flatten(1)
+        if around is None:
+            return observed_frame.flatten(1)
+        present = ~around[:, :, 0].isnan()  # (B, K, T_obs)
+        return torch.cat(
+            [observed_frame.flatten(1), around.nan_to_num(0.0).flatten(1), present.flatten(1)], 1
+        )
 
     def fit(
         self,
@@ -238,6 +301,7 @@ class Forecaster:
         rotate: bool = False,
         speed_range: tuple[float, float] | None = None,
         retries: int = 0,
+        neighbours: Tensor | None = None,
     ) -> list[dict[str, float]]:
         """Fit the dictionary and the flow jointly on physical windows ``(N, C, T_obs + T_pred)``.
 
@@ -255,7 +319,8 @@ class Forecaster:
         encoder can collapse into many poor events mid-run and not recover), train again from the
         same start at half the learning rate, up to that many times. A retry is the run a fresh
         forecaster would make at that rate, and the history returned is the last run's (its ``lr``
-        says the rate).
+        says the rate). ``neighbours`` ``(N, K, C, T_obs)``: the agents around each window, for a
+        forecaster made with ``neighbours > 0`` (the augmentations turn and scale them with it).
         """
         if retries < 0:
             raise ValueError(f"retries must be >= 0, got {retries}")
@@ -280,9 +345,18 @@ class Forecaster:
         torch.manual_seed(seed)
         if self.scale is None:
             self.scale = frame_scale(windows, self.anchor_index, self.frame)
+        observed = windows[..., : self.obs_len]
         if self.pace and self.pace_ref is None:
-            self.pace_ref = float(pace(windows[..., : self.obs_len]).mean().clamp(min=1e-8))
-        y, valid, cond = self.encode(windows)
+            self.pace_ref = float(pace(observed).mean().clamp(min=1e-8))
+        if self.neighbours and self.neighbour_scale is None:  # RMS distance to the neighbours present
+            last = self.neighbour_frame(neighbours, observed, scaled=False)[..., -1]
+            present = last[~last.isnan()]
+            self.neighbour_scale = (
+                float(present.pow(2).mean().sqrt().clamp(min=1e-8)) if len(present) else 1.0
+            )
+        y, valid = self.to_model(windows)
+        around = self.neighbour_frame(neighbours, observed)
+        cond = self.context(y[..., : self.obs_len], around)
         if self.method == "sfm":
             self.model.dictionary.init_from_segments(y, valid, generator=torch.Generator().manual_seed(seed))
         gen = torch.Generator().manual_seed(seed + 1)
@@ -295,13 +369,21 @@ class Forecaster:
             if not rotate and log_speeds is None:
                 return self.model.loss(y[idx], valid[idx], cond[idx])
             y_aug = y[idx]
+            around_aug = None if around is None else around[idx]
             if rotate:
-                y_aug = rotate_plane(y_aug, torch.rand(batch_size, generator=turns) * 2 * math.pi)
+                turn = torch.rand(batch_size, generator=turns) * 2 * math.pi
+                y_aug = rotate_plane(y_aug, turn)
+                if around_aug is not None:
+                    k = around_aug.shape[1]
+                    turned = rotate_plane(around_aug.flatten(0, 1), turn.repeat_interleave(k))
+                    around_aug = turned.view(around_aug.shape)
             if log_speeds is not None:  # both frames are linear in the motion about the anchor
                 lo, hi = log_speeds
                 factor = (lo + (hi - lo) * torch.rand(batch_size, generator=speeds)).exp()
                 y_aug = y_aug * factor[:, None, None]
-            return self.model.loss(y_aug, valid[idx], self.context(y_aug[..., : self.obs_len]))
+                if around_aug is not None:
+                    around_aug = around_aug * factor[:, None, None, None]
+            return self.model.loss(y_aug, valid[idx], self.context(y_aug[..., : self.obs_len], around_aug))
 
         history = fit(
             self.model, loss_fn, steps, lr=lr, progress=progress, desc=self.method, warn_diverged=not retries
@@ -315,7 +397,9 @@ class Forecaster:
             stacklevel=2,
         )
         self.model.load_state_dict(start)
-        return self.fit(windows, steps, batch_size, lr / 2, seed, progress, rotate, speed_range, retries - 1)
+        return self.fit(
+            windows, steps, batch_size, lr / 2, seed, progress, rotate, speed_range, retries - 1, neighbours
+        )
 
     @torch.no_grad()
     def predict(
@@ -326,6 +410,7 @@ class Forecaster:
         anchor_prefix: bool = True,
         pool: int | None = None,
         keep: str = "representatives",
+        neighbours: Tensor | None = None,
         **sampling,
     ) -> Tensor:
         """Future paths ``(B, num_samples, C, T_pred)`` from observed prefixes ``(B, C, T_obs)``.
@@ -336,7 +421,8 @@ class Forecaster:
         ``method="dense"`` it fixes the observed coordinates themselves. ``pool`` draws that many
         samples per prefix and keeps ``num_samples`` of them: ``keep="representatives"`` k-means
         medoids (:func:`representative_samples`), ``"distinct"`` the first distinct draws
-        (:func:`first_distinct`).
+        (:func:`first_distinct`). ``neighbours`` ``(B, K, C, T_obs)``: the agents around each
+        prefix, for a forecaster made with ``neighbours > 0``.
         """
         self._check(observed, self.obs_len, "observed prefix")
         if keep not in KEEP:
@@ -347,13 +433,15 @@ class Forecaster:
                     f"pool ({pool}) draws the samples that num_samples ({num_samples}) are chosen from: it "
                     "must be at least num_samples, and the deterministic forecast has nothing to choose from"
                 )
-            drawn = self.predict(observed, pool, anchor_prefix=anchor_prefix, **sampling)
+            drawn = self.predict(
+                observed, pool, anchor_prefix=anchor_prefix, neighbours=neighbours, **sampling
+            )
             return KEEP[keep](drawn, num_samples)
         if self.scale is None:
             raise ValueError("the forecaster is not fitted: call fit() first (its frame scale is unknown)")
         self.model.eval()
         padded = torch.cat([observed, observed[..., -1:].expand(-1, -1, self.pred_len)], dim=-1)
-        y, valid, cond = self.encode(padded)
+        y, valid, cond = self.encode(padded, neighbours)
         if anchor_prefix:
             if self.method == "sfm":
                 valid[:, self.obs_len :] = False
@@ -389,6 +477,8 @@ class Forecaster:
             "heading": self.heading,
             "pace_ref": self.pace_ref,
             "pace_floor": self.pace_floor,
+            "neighbours": self.neighbours,
+            "neighbour_scale": self.neighbour_scale,
             "method": self.method,
             "config": config,
             "state": self.model.state_dict(),
@@ -417,9 +507,11 @@ class Forecaster:
                 heading=blob.get("heading", False),  # files saved before the options have none
                 pace=blob.get("pace_ref") is not None,
                 pace_floor=blob.get("pace_floor", PACE_FLOOR),
+                neighbours=blob.get("neighbours", 0),
                 **blob["config"],
             )
             f.pace_ref = blob.get("pace_ref")
+            f.neighbour_scale = blob.get("neighbour_scale")
             f.model.load_state_dict(blob["state"])
         except Exception as err:
             raise ValueError(
@@ -437,7 +529,7 @@ class Forecaster:
                 f"reconstruct needs a primitive dictionary; method={self.method!r} has none (use method='sfm')"
             )
         self._check(windows, self.obs_len + self.pred_len, "windows")
-        y, valid, _ = self.encode(windows)
+        y, valid = self.to_model(windows)
         events = self.model.infer_placement(y, valid, sample=False)
         y_hat, _ = self.model.compose(events)
         return self.to_world(y_hat[:, None], windows[..., : self.obs_len])[:, 0], events

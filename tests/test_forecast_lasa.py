@@ -2,6 +2,7 @@
 
 import pytest
 import torch
+from torch import Tensor
 
 from lerobot_sfm.data.lasa import load_lasa
 from lerobot_sfm.data.windows import make_windows
@@ -263,3 +264,75 @@ def test_a_diverged_fit_trains_again_at_half_the_rate_from_the_same_start(lasa_w
         assert torch.equal(a, b), name
     with pytest.raises(ValueError, match="retries must be >= 0"):
         fresh.fit(train, steps=3, progress=False, retries=-1)
+
+
+def around(windows: Tensor, k: int = 3, seed: int = 0) -> Tensor:
+    """``(N, k, 2, 8)`` made-up neighbours of each window: its own prefix shifted by a few metres
+    (so they walk beside it), the last slot absent at the first steps."""
+    g = torch.Generator().manual_seed(seed)
+    shift = torch.randn(len(windows), k, 2, 1, generator=g)
+    nb = windows[:, None, :, :8] + shift
+    nb[:, -1, :, :3] = float("nan")
+    return nb
+
+
+@pytest.mark.parametrize("method", ["sfm", "dense"])
+def test_neighbours_enter_the_context_in_the_windows_frame(lasa_windows, tmp_path, method):
+    train, test = lasa_windows
+    sizes = dict(num_atoms=8, max_atom_len=4) if method == "sfm" else {}
+    f = Forecaster(2, 8, 12, method=method, dim=16, depth=1, heading=True, neighbours=3, **sizes)
+    assert f.config.cond_dim == 2 * 8 + 3 * 3 * 8  # the prefix, then each neighbour's positions and presence
+    f.fit(train, steps=3, batch_size=8, progress=False, rotate=False, neighbours=around(train))
+    assert f.neighbour_scale > 0
+    nb = around(test[:4], seed=1)
+    _, _, context = f.encode(test[:4], nb)
+    own, rest = context[:, :16], context[:, 16:]
+    torch.testing.assert_close(own, f.encode(test[:4], nb[:, :0])[2][:, :16])
+    present = rest[:, 3 * 2 * 8 :].view(4, 3, 8)
+    assert bool(present[:, :2].all()) and not bool(present[:, 2, :3].any()) and bool(present[:, 2, 3:].all())
+    # a window and its neighbours turned about its anchor: the same context (heading frame)
+    angle = torch.tensor([0.3, 1.7, -2.4, 3.0])
+    anchor = test[:4, :, 7:8]
+    turned = rotate_plane(test[:4] - anchor, angle) + anchor
+    nb_turned = rotate_plane((nb - anchor[:, None]).flatten(0, 1), angle.repeat_interleave(3)).view(nb.shape)
+    nb_turned = nb_turned + anchor[:, None]
+    torch.testing.assert_close(f.encode(turned, nb_turned)[2], context, atol=1e-4, rtol=1e-4)
+    # fewer neighbours given than the context holds: the rest are absent, not an error
+    fewer = f.encode(test[:4], nb[:, :2])[2]
+    torch.testing.assert_close(fewer[:, : 16 + 2 * 2 * 8], context[:, : 16 + 2 * 2 * 8])
+    assert not bool(fewer[:, -8:].any())
+    # the saved forecaster reads them the same way
+    plain = f.predict(test[:4, :, :8], 2, deterministic=True, neighbours=nb)
+    f.save(tmp_path / "f.pt")
+    loaded, _ = Forecaster.load(tmp_path / "f.pt")
+    assert loaded.neighbours == 3 and loaded.neighbour_scale == f.neighbour_scale
+    torch.testing.assert_close(loaded.predict(test[:4, :, :8], 2, deterministic=True, neighbours=nb), plain)
+    with pytest.raises(ValueError, match="reads 3 neighbours per window: pass neighbours"):
+        f.predict(test[:4, :, :8])
+    with pytest.raises(ValueError, match=r"neighbours must be \(N, K, C, T_obs\) = \(4, K, 2, 8\)"):
+        f.predict(test[:4, :, :8], neighbours=nb[:, :, :, :5])
+    with pytest.raises(ValueError, match="mark an absent agent with NaN"):
+        f.predict(test[:4, :, :8], neighbours=nb.nan_to_num(posinf=0.0, nan=float("inf")))
+    with pytest.raises(ValueError, match="neighbours must be an integer >= 0"):
+        Forecaster(2, 8, 12, neighbours=-1)
+
+
+def test_a_forecaster_with_neighbours_learns_what_only_they_tell():
+    """Walkers who stand still, then walk towards their nearest neighbour: the prefix says nothing of
+    the direction, the neighbours say all of it."""
+    g = torch.Generator().manual_seed(0)
+    n = 512
+    heading = torch.rand(n, generator=g) * 2 * torch.pi
+    towards = torch.stack([heading.cos(), heading.sin()], 1)  # (N, 2)
+    steps = torch.cat([torch.zeros(8), 0.2 * torch.arange(1, 13)])
+    windows = towards[:, :, None] * steps + 0.01 * torch.randn(n, 2, 20, generator=g)
+    neighbours = (2.0 * towards)[:, None, :, None].expand(-1, 1, -1, 8).clone()
+    errors = {}
+    for k in (0, 1):
+        torch.manual_seed(0)
+        f = Forecaster(2, 8, 12, method="dense", dim=32, depth=1, neighbours=k)
+        train, test = slice(0, 448), slice(448, None)
+        f.fit(windows[train], steps=300, batch_size=64, progress=False, neighbours=neighbours[train])
+        guess = f.predict(windows[test, :, :8], 1, deterministic=True, neighbours=neighbours[test])
+        errors[k] = float(fde(guess[:, 0], windows[test, :, 8:]).mean())
+    assert errors[1] < 0.5 * errors[0], errors  # with no neighbours the direction is a guess

@@ -12,7 +12,10 @@ from lerobot_sfm.data.eth_ucy import (
     TEST_WINDOWS_SOCIAL_GAN,
     AgentTracks,
     eth_ucy_windows,
+    neighbour_prefixes,
     read_eth_ucy,
+    read_track_file,
+    tracks_to_windows,
 )
 from lerobot_sfm.data.lerobot_features import load_lerobot_tracks
 from lerobot_sfm.data.motraj3d import (
@@ -55,6 +58,43 @@ def test_eth_ucy_tracks_have_frame_ids(shared_data):
         assert track.shape == (2, len(frames))
         assert (frames.diff() > 0).all()
         assert (frames % 10 == 0).all()
+
+
+def test_neighbour_prefixes_are_the_nearest_agents_of_the_same_file(shared_data, tmp_path):
+    """Three walkers in one file, one in another: each window's neighbours, nearest first, NaN where
+    absent; the other file's walker is never a neighbour."""
+    rows = []
+    for f in range(0, 60, 10):  # agent 1 at x = 0, agent 2 at x = 1 (from frame 20), agent 3 at x = 5
+        rows += [(f, 1, 0.0, f / 100), (f, 3, 5.0, 0.0)]
+        if f >= 20:
+            rows.append((f, 2, 1.0, 0.0))
+    (tmp_path / "a.txt").write_text("".join(f"{f}\t{a}\t{x}\t{y}\n" for f, a, x, y in rows))
+    (tmp_path / "b.txt").write_text("".join(f"{f}\t1\t0.5\t0.0\n" for f in range(0, 60, 10)))
+    tracks = AgentTracks()
+    for name in ("a.txt", "b.txt"):
+        tracks.extend(read_track_file(tmp_path / name, 2))
+    windows, owner = tracks_to_windows(tracks, 4, 1, 10)
+    nb = neighbour_prefixes(tracks, 4, 2, 3, 1, 10)
+    assert nb.shape == (len(windows), 3, 2, 2)
+    for w in range(len(windows)):
+        track = int(owner[w])
+        at = nb[w, :, 0, -1]  # the neighbours' x at the window's last observed frame
+        if tracks.files[track].endswith("b.txt"):
+            assert nb[w].isnan().all()  # alone in its file
+            continue
+        start = float(tracks.frames[track][0]) + 10 * int((owner[:w] == track).sum())
+        me = float(windows[w, 0, 1])
+        present = at[~at.isnan()]
+        assert (present.sub(me).abs().diff() >= 0).all(), "nearest first"
+        expected = {0.0: [1.0, 5.0], 1.0: [0.0, 5.0], 5.0: [1.0, 0.0]}[me]
+        if start + 10 < 20:  # agent 2 has not come yet at the anchor
+            expected = [x for x in expected if x != 1.0]
+        assert present.tolist() == expected
+        assert nb[w, len(expected) :].isnan().all()
+        if me != 1.0 and start < 20 <= start + 10:  # agent 2 arrives at the anchor: absent before it
+            assert nb[w, 0, :, 0].isnan().all() and not nb[w, 0, :, 1].isnan().any()
+    real = read_eth_ucy("eth", "test", shared_data / "eth_ucy")
+    assert neighbour_prefixes(real, 20, 8, 4, 1, 10).shape == (TEST_WINDOWS["eth"], 4, 2, 8)
 
 
 # --------------------------------------------------------------------------- RLDS

@@ -178,6 +178,56 @@ def tracks_to_windows(
     return windows, owner
 
 
+def neighbour_prefixes(
+    tracks: AgentTracks,
+    length: int,
+    obs: int,
+    k: int,
+    stride: int = 1,
+    frame_step: float | None = None,
+    social_gan: bool = False,
+) -> Tensor:
+    """The agents around every window of :func:`tracks_to_windows` (same arguments, same order):
+    ``(W, k, C, obs)`` positions over the window's observed frames of the ``k`` other agents of its
+    file nearest to its own agent at its last observed frame, nearest first; NaN where such an agent
+    is absent at a frame, and in every slot past the agents present at that last frame.
+    """
+    if frame_step is None:
+        frame_step = infer_frame_step(tracks)
+    _, owner = make_windows(tracks.tracks, length, stride, times=tracks.frames, time_step=frame_step)
+    starts = _window_starts(tracks, length, stride, frame_step)
+    if social_gan:
+        keep = _social_gan_keep(tracks, owner, starts, length, frame_step)
+        owner, starts = owner[keep], starts[keep]
+    channels = tracks.tracks[0].shape[0] if len(tracks) else 0
+    out = torch.full((len(owner), k, channels, obs), float("nan"))
+    for fname in sorted(set(tracks.files)):
+        idx = [i for i, f in enumerate(tracks.files) if f == fname]
+        lo = min(float(tracks.frames[i].min()) for i in idx)
+        slots = [np.rint((tracks.frames[i].numpy() - lo) / frame_step).astype(np.int64) for i in idx]
+        grid = np.full((len(idx), int(max(s.max() for s in slots)) + 1, channels), np.nan, dtype=np.float32)
+        for j, (i, s) in enumerate(zip(idx, slots, strict=True)):
+            grid[j, s] = tracks.tracks[i].numpy().T
+        local = {i: j for j, i in enumerate(idx)}
+        rows = torch.isin(owner, torch.tensor(idx)).nonzero()[:, 0].numpy()
+        if not len(rows) or not k:
+            continue
+        me = np.array([local[int(owner[r])] for r in rows])
+        first = np.rint((starts[rows].numpy() - lo) / frame_step).astype(np.int64)
+        anchor = first + obs - 1
+        others = grid[:, anchor]  # (A, W_file, C): every agent of the file at each window's anchor frame
+        dist = np.sqrt(((others - others[me, np.arange(len(rows))][None]) ** 2).sum(-1))  # (A, W_file)
+        dist[me, np.arange(len(rows))] = np.nan  # not its own neighbour
+        dist = np.where(np.isnan(dist), np.inf, dist)
+        nearest = np.argsort(dist, axis=0, kind="stable")[:k]  # (k', W_file), k' = min(k, A)
+        steps = first[None, :, None] + np.arange(obs)[None, None]  # (1, W_file, obs)
+        prefixes = grid[nearest[..., None], steps]  # (k', W_file, obs, C)
+        absent = np.isinf(np.take_along_axis(dist, nearest, 0))  # fewer agents present than k'
+        prefixes[absent] = np.nan
+        out[torch.as_tensor(rows), : len(nearest)] = torch.as_tensor(prefixes.transpose(1, 0, 3, 2).copy())
+    return out
+
+
 def infer_frame_step(tracks: AgentTracks) -> float:
     """The most common difference between consecutive frame ids (the sampling step)."""
     diffs = torch.cat([f.diff() for f in tracks.frames if len(f) > 1])
