@@ -202,15 +202,23 @@ def settings(args: argparse.Namespace) -> dict:
             cfg["pace_floor"] = args.pace
     if args.retries:  # as above
         cfg["retries"] = args.retries
+    if getattr(args, "neighbours", 0):  # as above; only B2 has other agents to read
+        cfg["neighbours"] = args.neighbours
     return cfg
 
 
 # --------------------------------------------------------------------------------------------- data
-def subsample(windows: Tensor, limit: int | None) -> Tensor:
-    """At most ``limit`` windows, evenly spread over the set (deterministic, keeps every scene part)."""
-    if limit is None or len(windows) <= limit:
-        return windows
-    return windows[torch.linspace(0, len(windows) - 1, limit).round().long()]
+def subsample(windows: Tensor, limit: int | None, *alongside: Tensor | None) -> Tensor | tuple:
+    """At most ``limit`` windows, evenly spread over the set (deterministic, keeps every scene part);
+    with ``alongside`` tensors (one row per window, or None), those rows too, as a tuple."""
+    keep = (
+        slice(None) if limit is None or len(windows) <= limit else torch.linspace(0, len(windows) - 1, limit)
+    )
+    if not isinstance(keep, slice):
+        keep = keep.round().long()
+    if not alongside:
+        return windows[keep]
+    return windows[keep], *(None if a is None else a[keep] for a in alongside)
 
 
 def mean_step(windows: Tensor) -> float:
@@ -231,6 +239,7 @@ def build(
     kwargs.update(overrides)
     frames = {flag: cfg.get(flag, False) for flag in ("heading", "pace")}
     frames["pace_floor"] = cfg.get("pace_floor", PACE_FLOOR)
+    frames["neighbours"] = cfg.get("neighbours", 0)
     return Forecaster(channels, obs, pred, frame=frame or cfg["frame"], method=method, **frames, **kwargs)
 
 
@@ -247,9 +256,11 @@ def best_of(
     temperature: float = 1.0,
     pool: int | None = None,
     keep: str = "representatives",
+    neighbours: Tensor | None = None,
 ) -> tuple[Tensor, Tensor, Tensor]:
     """Per-window minADE, minFDE and distinct forecasts ``(W,)`` of ``samples`` (:func:`distinct_samples`);
-    ``None`` is constant velocity.
+    ``None`` is constant velocity. ``neighbours``: the agents around each window, for a forecaster
+    that reads them.
 
     Sampling runs ``chunk`` windows at a time so that UNIV's 24334 windows x 20 samples fit; the
     seed is set once, so the numbers depend on (seed, chunk), not on anything run before.
@@ -262,7 +273,13 @@ def best_of(
     ades, fdes, distinct = [], [], []
     for i in tqdm(range(0, len(windows), chunk), desc=desc, disable=not progress, dynamic_ncols=True):
         s = forecaster.predict(
-            observed[i : i + chunk], samples, guidance=guidance, temperature=temperature, pool=pool, keep=keep
+            observed[i : i + chunk],
+            samples,
+            guidance=guidance,
+            temperature=temperature,
+            pool=pool,
+            keep=keep,
+            neighbours=None if neighbours is None else neighbours[i : i + chunk],
         )
         ades.append(min_ade(s, future[i : i + chunk]))
         fdes.append(min_fde(s, future[i : i + chunk]))
@@ -281,9 +298,14 @@ def run_method(
     label: str | None = None,
     frame: str | None = None,
     group: str = "",
+    neighbours: dict[str, Tensor] | None = None,
     **overrides,
 ) -> dict:
     """Fit (unless constant velocity), pick guidance on ``val``, evaluate best-of-K on ``test``.
+
+    ``neighbours`` ``{"train": ..., "val": ..., "test": ...}``: the agents around each split's
+    windows (:func:`lerobot_sfm.data.eth_ucy.neighbour_prefixes`), where ``cfg["neighbours"]`` asks
+    for them.
 
     Every row is also written to ``<out>/rows/<group>__<label>.json`` with the settings that made it;
     under ``--reuse`` a row whose file holds the same settings (and window counts) is read back
@@ -322,6 +344,7 @@ def run_method(
         label,
         frame,
         saved_model=(model_path, training_settings(made_by)),
+        neighbours=neighbours,
         **overrides,
     )
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -381,6 +404,7 @@ def evaluate_method(
     label: str,
     frame: str | None = None,
     saved_model: tuple[Path, dict] | None = None,
+    neighbours: dict[str, Tensor] | None = None,
     **overrides,
 ) -> dict:
     """One row, computed: fit, pick guidance (and temperature) on ``val``, best-of-K on ``test``.
@@ -390,6 +414,7 @@ def evaluate_method(
     settings is loaded instead of trained again (so other sampling options cost no training).
     """
     progress = not args.no_progress
+    around = neighbours or {}
     row: dict = {"method": label, "test_windows": len(test)}
     if method == "constant velocity":
         start = time.perf_counter()
@@ -412,6 +437,7 @@ def evaluate_method(
                 rotate=cfg.get("rotate", False),
                 speed_range=cfg.get("speed_range"),
                 retries=cfg.get("retries", 0),
+                neighbours=around.get("train"),
             )
             last, best, _ = loss_rise(history)
             fitted = {
@@ -449,6 +475,7 @@ def evaluate_method(
                         temperature=t,
                         pool=args.pool,
                         keep=args.keep,
+                        neighbours=around.get("val"),
                     )[0].mean()
                 )
                 for g, t in grid
@@ -471,6 +498,7 @@ def evaluate_method(
             temperature=temperature,
             pool=args.pool,
             keep=args.keep,
+            neighbours=around.get("test"),
         )
         row.update(
             eval_s=time.perf_counter() - start,
@@ -564,13 +592,28 @@ def protocol(args: argparse.Namespace, cfg: dict, **extra) -> dict:
 
 # --------------------------------------------------------------------------------------------- main
 def main(argv: list[str] | None = None) -> int:
-    from lerobot_sfm.data.eth_ucy import OBS, PRED, SCENES, eth_ucy_windows
+    from lerobot_sfm.data.eth_ucy import (
+        FRAME_STEP,
+        OBS,
+        PRED,
+        SCENES,
+        neighbour_prefixes,
+        read_eth_ucy,
+        tracks_to_windows,
+    )
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--root", type=Path, default=REPO.parent / "shared" / "data" / "eth_ucy")
     p.add_argument("--scenes", nargs="+", default=list(SCENES), choices=SCENES)
     p.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
     p.add_argument("--social-gan", action="store_true", help="Social-GAN's windows (drop lone pedestrians)")
+    p.add_argument(
+        "--neighbours",
+        type=int,
+        default=0,
+        help="sfm and dense also read the observed prefixes of the K agents nearest each window's walker "
+        "(Forecaster(neighbours=K)); 0: none",
+    )
     add_common_args(p)
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -579,11 +622,18 @@ def main(argv: list[str] | None = None) -> int:
 
     rows = []
     for scene in args.scenes:
-        train, _ = eth_ucy_windows(scene, "train", args.root, OBS, PRED, social_gan=args.social_gan)
-        val, _ = eth_ucy_windows(scene, "val", args.root, OBS, PRED, social_gan=args.social_gan)
-        test, _ = eth_ucy_windows(scene, "test", args.root, OBS, PRED, social_gan=args.social_gan)
-        test = subsample(test, limit)
-        val = subsample(val, limit or args.val_windows)
+        splits, around = {}, {}
+        for split in ("train", "val", "test"):
+            tracks = read_eth_ucy(scene, split, args.root)
+            length, frame_step = OBS + PRED, FRAME_STEP
+            splits[split] = tracks_to_windows(tracks, length, 1, frame_step, social_gan=args.social_gan)[0]
+            if args.neighbours:
+                around[split] = neighbour_prefixes(
+                    tracks, length, OBS, args.neighbours, 1, frame_step, social_gan=args.social_gan
+                )
+        train = splits["train"]
+        test, around["test"] = subsample(splits["test"], limit, around.get("test"))
+        val, around["val"] = subsample(splits["val"], limit or args.val_windows, around.get("val"))
         speed = {"train": mean_step(train), "test": mean_step(test)}
         print(
             f"[{scene}] train {len(train)}, val {len(val)} (for guidance), test {len(test)} windows; "
@@ -591,7 +641,9 @@ def main(argv: list[str] | None = None) -> int:
             flush=True,
         )
         for method in args.methods:
-            row = run_method(method, train, val, test, OBS, args, cfg, label=method, group=scene)
+            row = run_method(
+                method, train, val, test, OBS, args, cfg, label=method, group=scene, neighbours=around
+            )
             row.update(scene=scene, train_windows=len(train), mean_step_m=speed)
             rows.append(row)
             print(f"[{scene}] {method}: minADE {row['ade']:.3f} m, minFDE {row['fde']:.3f} m", flush=True)

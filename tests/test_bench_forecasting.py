@@ -404,7 +404,7 @@ def test_bench_rescores_saved_models_when_only_the_sampling_changes(shared_data,
 
 
 def test_bench_frame_options_reach_the_saved_models(shared_data, tmp_path):
-    """--heading and --pace build forecasters in those frames, saved with them for re-scoring."""
+    """--heading, --pace and --neighbours build forecasters that read those, saved with them for re-scoring."""
     out = tmp_path / "b2"
     args = ["--root", str(shared_data / "eth_ucy"), "--scenes", "eth", "--methods", "sfm", "dense"]
     run_script("bench_eth_ucy.py", out, *args, "--heading", "--pace")
@@ -412,12 +412,13 @@ def test_bench_frame_options_reach_the_saved_models(shared_data, tmp_path):
         loaded, extra = Forecaster.load(out / "models" / f"eth__{method}.pt")
         assert loaded.heading and loaded.pace and loaded.pace_ref > 0 and loaded.pace_floor == PACE_FLOOR
         assert extra["training"]["cfg"]["pace"] is True and "pace_floor" not in extra["training"]["cfg"]
-    more = ("--pace", "1.0", "--retries", "1", "--onset-draw", "categorical")
+    more = ("--pace", "1.0", "--retries", "1", "--onset-draw", "categorical", "--neighbours", "2")
     run_script("bench_eth_ucy.py", tmp_path / "floor", *args, *more)
     for method in ("sfm", "dense"):
         loaded, extra = Forecaster.load(tmp_path / "floor" / "models" / f"eth__{method}.pt")
         assert loaded.pace and not loaded.heading and loaded.pace_floor == 1.0
         assert extra["training"]["cfg"]["retries"] == 1
+        assert loaded.neighbours == 2 and loaded.config.cond_dim == 2 * 8 + 2 * 3 * 8
     drawn = {run: Forecaster.load(tmp_path / run / "models" / "eth__sfm.pt")[0] for run in ("b2", "floor")}
     assert {run: f.model.config.onset_draw for run, f in drawn.items()} == {
         "b2": "bernoulli",
