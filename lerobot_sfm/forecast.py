@@ -129,7 +129,7 @@ class Forecaster:
             its observed steps, nearest first, NaN where an agent is absent
             (:func:`lerobot_sfm.data.eth_ucy.neighbour_prefixes`). They enter the context relative
             to the window's anchor, in its frame (turned and paced with it), with a flag per step
-            saying who is there: the social context every published ETH/UCY forecaster reads.
+            saying who is there: the social context that published ETH/UCY forecasters read.
         model: overrides of :class:`SFMModelConfig` fields (``num_atoms``, ``max_atom_len``, ...),
             or of :class:`DenseFlowConfig` fields for ``method="dense"``.
     """
@@ -278,7 +278,7 @@ class Forecaster:
 
     def context(self, observed_frame: Tensor, around: Tensor | None = None) -> Tensor:
         """``(B, cond_dim)`` context from the observed prefix in the model frame, then (with
-        neighbours) their model-frame prefixes ``around`` (:meth:`around`, 0 where absent) and
+        neighbours) their model-frame prefixes ``around`` (:meth:`neighbour_frame`, 0 where absent) and
         whether each is there at each step."""
         if self.frame == "displacement":
             observed_frame = observed_frame.clone()

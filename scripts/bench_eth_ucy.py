@@ -211,11 +211,9 @@ def settings(args: argparse.Namespace) -> dict:
 def subsample(windows: Tensor, limit: int | None, *alongside: Tensor | None) -> Tensor | tuple:
     """At most ``limit`` windows, evenly spread over the set (deterministic, keeps every scene part);
     with ``alongside`` tensors (one row per window, or None), those rows too, as a tuple."""
-    keep = (
-        slice(None) if limit is None or len(windows) <= limit else torch.linspace(0, len(windows) - 1, limit)
-    )
-    if not isinstance(keep, slice):
-        keep = keep.round().long()
+    keep = slice(None)
+    if limit is not None and len(windows) > limit:
+        keep = torch.linspace(0, len(windows) - 1, limit).round().long()
     if not alongside:
         return windows[keep]
     return windows[keep], *(None if a is None else a[keep] for a in alongside)
