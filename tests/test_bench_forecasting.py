@@ -419,6 +419,16 @@ def test_bench_frame_options_reach_the_saved_models(shared_data, tmp_path):
         assert loaded.pace and not loaded.heading and loaded.pace_floor == 1.0
         assert extra["training"]["cfg"]["retries"] == 1
         assert loaded.neighbours == 2 and loaded.config.cond_dim == 2 * 8 + 2 * 3 * 8
+    # the check of what the neighbours are worth scores the saved model as the bench did, then without them
+    model = tmp_path / "floor" / "models" / "eth__dense.pt"
+    cmd = [sys.executable, str(REPO / "scripts" / "neighbour_check.py"), str(model), "--scene", "eth"]
+    cmd += ["--root", str(shared_data / "eth_ucy"), "--windows", "4"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120, cwd=REPO)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    row = json.loads((tmp_path / "floor" / "rows" / "eth__dense.json").read_text())["row"]
+    lines = dict(line.strip().split(": ", 1) for line in proc.stdout.splitlines()[1:])
+    assert set(lines) == {"their neighbours", "none present", "another window's neighbours"}
+    assert lines["their neighbours"] == f"minADE {row['ade']:.3f} m, minFDE {row['fde']:.3f} m"
     drawn = {run: Forecaster.load(tmp_path / run / "models" / "eth__sfm.pt")[0] for run in ("b2", "floor")}
     assert {run: f.model.config.onset_draw for run, f in drawn.items()} == {
         "b2": "bernoulli",
