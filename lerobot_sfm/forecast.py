@@ -130,6 +130,9 @@ class Forecaster:
             (:func:`lerobot_sfm.data.eth_ucy.neighbour_prefixes`). They enter the context relative
             to the window's anchor, in its frame (turned and paced with it), with a flag per step
             saying who is there: the social context that published ETH/UCY forecasters read.
+            Measured on B2 with 4 (``docs/benchmarks.md``): dense's average is unchanged (0.299/0.526
+            to 0.303/0.530 m), and its forecasts read how crowded a scene is more than where the
+            others go; hence off.
         model: overrides of :class:`SFMModelConfig` fields (``num_atoms``, ``max_atom_len``, ...),
             or of :class:`DenseFlowConfig` fields for ``method="dense"``.
     """

@@ -74,7 +74,10 @@ class SFMModelConfig:
             per step among the atoms and "no onset"
             (:func:`lerobot_sfm.placement.straight_through_categorical`), so an atom's gradient reads
             "start this atom instead of the others" rather than "start one more". Both give the same
-            events at ``sample=False``. Ignored by the tiling.
+            events at ``sample=False``. Ignored by the tiling. Measured on B2 (``docs/benchmarks.md``):
+            no categorical run collapses at lr 1e-3 and its atoms say the windows better, but the
+            forecasts are no better (0.358/0.638 m against 0.341/0.587 with the Bernoulli and a
+            retry at half the rate); hence off.
         num_trajectories: rows of the table when ``placement="table"``.
         encoder_hidden: width of the placement encoder.
         init_rate: starting onset probability per step.
