@@ -236,6 +236,11 @@ class Forecaster:
         :attr:`neighbour_scale` (unless not ``scaled``); ``neighbours`` slots, NaN where no agent
         is. ``None`` for a forecaster without neighbours."""
         if not self.neighbours:
+            if neighbours is not None:
+                raise ValueError(
+                    "this forecaster reads no neighbours (made with neighbours=0): drop neighbours=, or "
+                    "make and fit a Forecaster(neighbours=K) to use them"
+                )
             return None
         n, c, t = observed.shape
         if neighbours is None:

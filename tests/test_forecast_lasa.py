@@ -315,6 +315,8 @@ def test_neighbours_enter_the_context_in_the_windows_frame(lasa_windows, tmp_pat
         f.predict(test[:4, :, :8], neighbours=nb.nan_to_num(posinf=0.0, nan=float("inf")))
     with pytest.raises(ValueError, match="neighbours must be an integer >= 0"):
         Forecaster(2, 8, 12, neighbours=-1)
+    with pytest.raises(ValueError, match="reads no neighbours"):
+        tiny_fitted(train, method).predict(test[:4, :, :8], neighbours=nb)
 
 
 def test_a_forecaster_with_neighbours_learns_what_only_they_tell():
@@ -332,7 +334,8 @@ def test_a_forecaster_with_neighbours_learns_what_only_they_tell():
         torch.manual_seed(0)
         f = Forecaster(2, 8, 12, method="dense", dim=32, depth=1, neighbours=k)
         train, test = slice(0, 448), slice(448, None)
-        f.fit(windows[train], steps=300, batch_size=64, progress=False, neighbours=neighbours[train])
-        guess = f.predict(windows[test, :, :8], 1, deterministic=True, neighbours=neighbours[test])
+        given = (lambda part: neighbours[part]) if k else (lambda part: None)
+        f.fit(windows[train], steps=300, batch_size=64, progress=False, neighbours=given(train))
+        guess = f.predict(windows[test, :, :8], 1, deterministic=True, neighbours=given(test))
         errors[k] = float(fde(guess[:, 0], windows[test, :, 8:]).mean())
     assert errors[1] < 0.5 * errors[0], errors  # with no neighbours the direction is a guess
