@@ -356,14 +356,13 @@ class Forecaster:
         observed = windows[..., : self.obs_len]
         if self.pace and self.pace_ref is None:
             self.pace_ref = float(pace(observed).mean().clamp(min=1e-8))
-        if self.neighbours and self.neighbour_scale is None:  # RMS distance to the neighbours present
-            last = self.neighbour_frame(neighbours, observed, scaled=False)[..., -1]
-            present = last[~last.isnan()]
-            self.neighbour_scale = (
-                float(present.pow(2).mean().sqrt().clamp(min=1e-8)) if len(present) else 1.0
-            )
+        around = self.neighbour_frame(neighbours, observed, scaled=False)
+        if around is not None:
+            if self.neighbour_scale is None:  # RMS distance to the neighbours present
+                last = around[..., -1][~around[..., -1].isnan()]
+                self.neighbour_scale = float(last.pow(2).mean().sqrt().clamp(min=1e-8)) if len(last) else 1.0
+            around = around / self.neighbour_scale
         y, valid = self.to_model(windows)
-        around = self.neighbour_frame(neighbours, observed)
         cond = self.context(y[..., : self.obs_len], around)
         if self.method == "sfm":
             self.model.dictionary.init_from_segments(y, valid, generator=torch.Generator().manual_seed(seed))
