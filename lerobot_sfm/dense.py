@@ -187,14 +187,16 @@ class DenseFlowModel(nn.Module):
         return fm, {"flow": fm, "endpoint": end}
 
     # ----------------------------------------------------------------------------- sampling
-    @torch.no_grad()
-    def generate(self, cond: Tensor | None = None, num_samples: int = 1, **options) -> Tensor:
+    def generate(
+        self, cond: Tensor | None = None, num_samples: int = 1, grad: bool = False, **options
+    ) -> Tensor:
         """Sampled trajectories ``(B, num_samples, C, L)`` in the model's frame.
 
         ``options`` are :func:`~lerobot_sfm.model.sample_flow`'s, as for
         :meth:`SFMModel.sample_placement`; here ``known`` ``(B, C, L)`` coordinates with
         ``known_mask`` ``(B, 1, L)`` fix those steps (an observed prefix) exactly. Steps at or past
-        ``valid_len`` are zero.
+        ``valid_len`` are zero. ``grad`` keeps the gradients (for best-of-K tuning).
         """
-        x, inside = sample_flow(self, self.config.channels, cond, num_samples, **options)
+        with torch.set_grad_enabled(grad):
+            x, inside = sample_flow(self, self.config.channels, cond, num_samples, **options)
         return (x * inside).reshape(-1, num_samples, *x.shape[1:])

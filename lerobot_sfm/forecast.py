@@ -447,22 +447,112 @@ class Forecaster:
         if self.scale is None:
             raise ValueError("the forecaster is not fitted: call fit() first (its frame scale is unknown)")
         self.model.eval()
-        padded = torch.cat([observed, observed[..., -1:].expand(-1, -1, self.pred_len)], dim=-1)
-        y, valid, cond = self.encode(padded, neighbours)
-        if anchor_prefix:
-            if self.method == "sfm":
-                valid[:, self.obs_len :] = False
-                sampling["known"] = self.model.infer_placement(y, valid, sample=False)
-            else:
-                sampling["known"] = y  # the future part is padding; known_mask leaves it to the flow
-            steps = torch.arange(self.config.length)
-            sampling["known_mask"] = (steps < self.obs_len)[None, None].expand(len(y), 1, -1)
         if deterministic:
             rows = self.model.dictionary.num_atoms if self.method == "sfm" else self.config.channels
             shape = (observed.shape[0] * num_samples, rows, self.config.length)
             sampling["noise"] = torch.zeros(shape)
-        gen = self.model.generate(cond, num_samples, **sampling)  # (B, S, C, L)
+        return self.draw(observed, num_samples, anchor_prefix, neighbours, **sampling)
+
+    def draw(
+        self,
+        observed: Tensor,
+        num_samples: int,
+        anchor_prefix: bool = True,
+        neighbours: Tensor | None = None,
+        grad: bool = False,
+        **sampling,
+    ) -> Tensor:
+        """:meth:`predict`'s sampled futures ``(B, num_samples, C, T_pred)``, unchecked; with ``grad``,
+        differentiable in the flow's (and the residual correction's) weights."""
+        padded = torch.cat([observed, observed[..., -1:].expand(-1, -1, self.pred_len)], dim=-1)
+        with torch.no_grad():
+            y, valid, cond = self.encode(padded, neighbours)
+            if anchor_prefix:
+                if self.method == "sfm":
+                    valid[:, self.obs_len :] = False
+                    sampling["known"] = self.model.infer_placement(y, valid, sample=False)
+                else:
+                    sampling["known"] = y  # the future part is padding; known_mask leaves it to the flow
+                steps = torch.arange(self.config.length)
+                sampling["known_mask"] = (steps < self.obs_len)[None, None].expand(len(y), 1, -1)
+        gen = self.model.generate(cond, num_samples, grad=grad, **sampling)  # (B, S, C, L)
         return self.to_world(gen, observed)[..., self.obs_len :]
+
+    def tune_best_of(
+        self,
+        windows: Tensor,
+        steps: int = 300,
+        k: int = 20,
+        batch_size: int = 32,
+        lr: float = 1e-4,
+        sample_steps: int | None = None,
+        seed: int = 0,
+        progress: bool = True,
+        rotate: bool = False,
+        neighbours: Tensor | None = None,
+    ) -> list[dict[str, float]]:
+        """After :meth:`fit`: train the sampler on its own best of ``k`` draws (physical windows
+        ``(N, C, T_obs + T_pred)``).
+
+        Each step draws ``k`` futures per window exactly as :meth:`predict` does (the prefix
+        anchored, ``sample_steps`` Euler steps, default the config's), differentiably, and
+        minimises ``min_k ADE + min_k FDE`` in physical units: only the draw nearest the truth is
+        pulled towards it, so the others are free to cover other futures. This is the variety
+        loss of Social GAN (Gupta et al., CVPR 2018) and the implicit maximum likelihood
+        estimation that MoFlow (Fu et al., CVPR 2025) trains its one-step sampler with: the
+        objective of the best-of-``k`` metric itself, where flow matching fits the distribution.
+        sfm's dictionary and placement encoder stay as fitted (every forecast is still a
+        composition of the same atoms): the flow learns, through the thresholded events'
+        straight-through gradients, where to place them, and the residual correction what to add.
+        ``sample_steps`` becomes the config's, so :meth:`predict` samples as tuned. ``rotate``
+        turns every window (and its neighbours) about its anchor by a random angle, as in :meth:`fit`.
+        """
+        if self.scale is None:
+            raise ValueError("tune_best_of tunes a fitted sampler: call fit() first")
+        if k < 2:
+            raise ValueError(f"k must be >= 2 (the draws the best is taken over), got {k}")
+        self._check(windows, self.obs_len + self.pred_len, "training windows")
+        if sample_steps is not None:
+            if sample_steps < 1:
+                raise ValueError(f"sample_steps must be >= 1, got {sample_steps}")
+            self.config.sample_steps = sample_steps
+        if rotate and self.config.channels < 2:
+            raise ValueError(f"rotate needs at least 2 coordinates (a plane), got {self.config.channels}")
+        self.neighbour_frame(neighbours, windows[:1, :, : self.obs_len])  # the same errors as predict's
+        torch.manual_seed(seed)
+        gen = torch.Generator().manual_seed(seed + 1)
+        turns = torch.Generator().manual_seed(seed + 2)
+        fixed = list(self.model.dictionary.parameters()) if self.method == "sfm" else []
+        for p in fixed:
+            p.requires_grad_(False)
+
+        def loss_fn(step: int):
+            idx = torch.randint(len(windows), (batch_size,), generator=gen)
+            w, around = windows[idx], None if neighbours is None else neighbours[idx]
+            if rotate:
+                anchor = w[:, :, self.anchor_index, None]
+                turn = torch.rand(batch_size, generator=turns) * 2 * math.pi
+                w = rotate_plane(w - anchor, turn) + anchor
+                if around is not None:
+                    kk = around.shape[1]
+                    rel = (around - anchor[:, None]).flatten(0, 1)
+                    around = (
+                        rotate_plane(rel, turn.repeat_interleave(kk)).view(around.shape) + anchor[:, None]
+                    )
+            futures = self.draw(w[..., : self.obs_len], k, neighbours=around, grad=True)
+            dist = (futures - w[:, None, :, self.obs_len :]).pow(2).sum(2).clamp(min=1e-12).sqrt()
+            min_ade, min_fde = dist.mean(-1).amin(1), dist[..., -1].amin(1)
+            return min_ade + min_fde, {"min_ade": min_ade, "min_fde": min_fde}
+
+        try:
+            history = fit(
+                self.model, loss_fn, steps, lr=lr, progress=progress, desc=f"{self.method} best-of-{k}"
+            )
+        finally:
+            for p in fixed:
+                p.requires_grad_(True)
+        self.model.eval()
+        return history
 
     def save(self, path: str | Path, **extra: object) -> None:
         """Write the fitted forecaster (method, split, frame, scale, config, weights) to one file.

@@ -308,7 +308,6 @@ def check_batch(
         check_finite("context", cond)
 
 
-@torch.no_grad()
 def sample_flow(
     model: nn.Module,
     rows: int,
@@ -343,6 +342,9 @@ def sample_flow(
     support (the tiling's nearest legal chain); every Euler step then heads for that point instead
     of the endpoint itself, ``v = (snap(Z_t + (1 - t) v) - Z_t) / (1 - t)``, so the last step lands
     on it exactly. Euler only: Heun's last step calls the field at ``t = 1``, where this one is undefined.
+
+    Differentiable where the caller has gradients on (best-of-K tuning,
+    :meth:`lerobot_sfm.forecast.Forecaster.tune_best_of`); the models' samplers turn them off.
     """
     c = model.config
     model.check_inputs(cond=cond)
@@ -685,12 +687,12 @@ class SFMModel(nn.Module):
         return loss, parts
 
     # ----------------------------------------------------------------------------- sampling
-    @torch.no_grad()
     def sample_placement(
         self,
         cond: Tensor | None = None,
         num_samples: int = 1,
         *,
+        grad: bool = False,
         start: Tensor | None = None,
         start_weight: float = 0.0,
         continuity: float = 0.0,
@@ -719,7 +721,43 @@ class SFMModel(nn.Module):
         ``each_step`` (tiling) decodes the chain at every Euler step, not only at the end: each step
         heads for the legal chain nearest the flow's current endpoint (:func:`sample_flow`'s
         ``snap``), so the path stays among placements the dictionary side can produce.
+
+        ``grad`` keeps the gradients (the tiling's chain has none): the thresholded events pass
+        them straight through to the flow (:func:`lerobot_sfm.placement.binarize`), for training
+        on the samples themselves (best-of-K tuning).
         """
+        with torch.set_grad_enabled(grad):
+            return self._sample_placement(
+                cond,
+                num_samples,
+                grad,
+                start,
+                start_weight,
+                continuity,
+                target,
+                target_weight,
+                each_step,
+                options,
+            )
+
+    def _sample_placement(
+        self,
+        cond,
+        num_samples,
+        grad,
+        start,
+        start_weight,
+        continuity,
+        target,
+        target_weight,
+        each_step,
+        options,
+    ) -> Tensor:
+        if grad and self.config.placement == "tiling":
+            raise ValueError(
+                "the tiling's chain is a discrete search with no gradient: grad=True needs "
+                "placement='encoder' (or 'table')"
+            )
         if start_weight < 0 or continuity < 0 or target_weight < 0:
             raise ValueError(
                 f"start_weight, continuity and target_weight must be >= 0, got {start_weight}, {continuity}, "
@@ -735,7 +773,7 @@ class SFMModel(nn.Module):
         if self.config.placement != "tiling":
             with self.dictionary.frozen():  # the atoms do not change between network steps
                 z1, onsets = sample_flow(self, self.dictionary.num_atoms, cond, num_samples, **options)
-            return one_per_onset((z1 > 0.5).to(z1.dtype) * onsets, z1)
+            return one_per_onset(binarize(z1) * onsets, z1)  # binarize: z1 > 0.5, straight-through
         with self.dictionary.frozen():
             d = self.dictionary
             atoms, widths = d.effective_atoms(), d.integer_widths()
@@ -771,11 +809,13 @@ class SFMModel(nn.Module):
             z1, onsets = sample_flow(self, d.num_atoms, cond, num_samples, snap=snap, **options)
             return nearest_chain(z1, onsets)
 
-    @torch.no_grad()
-    def generate(self, cond: Tensor | None = None, num_samples: int = 1, **kwargs) -> Tensor:
-        """Sampled trajectories ``(B, num_samples, C, L)`` in the model's frame."""
-        with self.dictionary.frozen():
-            events = self.sample_placement(cond, num_samples, **kwargs)
+    def generate(
+        self, cond: Tensor | None = None, num_samples: int = 1, grad: bool = False, **kwargs
+    ) -> Tensor:
+        """Sampled trajectories ``(B, num_samples, C, L)`` in the model's frame; ``grad``: with their
+        gradients (:meth:`sample_placement`'s)."""
+        with torch.set_grad_enabled(grad), self.dictionary.frozen():
+            events = self.sample_placement(cond, num_samples, grad=grad, **kwargs)
             x = self.decode(events, None if cond is None else cond.repeat_interleave(num_samples, dim=0))
         return x.reshape(-1, num_samples, *x.shape[1:])
 

@@ -65,6 +65,21 @@ def add_common_args(p: argparse.ArgumentParser, default_steps: int = 3000) -> No
         "start at half the learning rate, up to this many times (Forecaster.fit(retries=...))",
     )
     p.add_argument("--samples", type=int, default=20, help="K of best-of-K")
+    p.add_argument(
+        "--tune-steps",
+        type=int,
+        default=0,
+        help="after the fit, train sfm's and dense's samplers this many steps on their own best of "
+        "--samples draws (Forecaster.tune_best_of; 0: off)",
+    )
+    p.add_argument("--tune-lr", type=float, default=2e-4, help="learning rate of --tune-steps")
+    p.add_argument(
+        "--tune-sample-steps",
+        type=int,
+        default=2,
+        help="Euler steps of the tuned sampler (it then samples with them at evaluation too)",
+    )
+    p.add_argument("--tune-batch-size", type=int, default=32, help="windows per step of --tune-steps")
     p.add_argument("--frame", default="displacement", choices=("displacement", "position"))
     p.add_argument("--dim", type=int, default=None, help="flow transformer width (sfm and dense)")
     p.add_argument("--depth", type=int, default=None, help="flow transformer blocks (sfm and dense)")
@@ -204,6 +219,14 @@ def settings(args: argparse.Namespace) -> dict:
         cfg["retries"] = args.retries
     if getattr(args, "neighbours", 0):  # as above; only B2 has other agents to read
         cfg["neighbours"] = args.neighbours
+    if args.tune_steps:  # as above
+        cfg["tune"] = {
+            "steps": 2 if args.smoke else args.tune_steps,
+            "lr": args.tune_lr,
+            "k": args.samples,
+            "sample_steps": args.tune_sample_steps,
+            "batch_size": min(args.tune_batch_size, 4) if args.smoke else args.tune_batch_size,
+        }
     return cfg
 
 
@@ -383,6 +406,11 @@ def training_settings(made_by: dict) -> dict:
     return {k: v for k, v in made_by.items() if k not in SAMPLING_SETTINGS}
 
 
+def fit_settings(training: dict) -> dict:
+    """``training`` settings without the best-of-K tuning: what the model it starts from depends on."""
+    return {**training, "cfg": {k: v for k, v in training["cfg"].items() if k != "tune"}}
+
+
 def method_settings(made_by: dict) -> dict:
     """``made_by`` without the settings its method does not read: only sfm reads ``cfg["sfm"]``
     (so a dense or constant-velocity row is reused by a run that changes only sfm's options)."""
@@ -419,39 +447,9 @@ def evaluate_method(
         a, f, n = best_of(None, test, obs, 1, args.eval_batch, args.seed)
         row.update(train_s=0.0, eval_s=time.perf_counter() - start, guidance=None, samples=1)
     else:
-        forecaster, fitted = load_fitted(saved_model) if args.reuse else (None, {})
-        if forecaster is None:
-            channels, length = train.shape[1], train.shape[2]
-            torch.manual_seed(args.seed)  # initial weights too: a row must not depend on the rows before it
-            forecaster = build(method, channels, obs, length - obs, cfg, frame, **overrides)
-            start = time.perf_counter()
-            history = forecaster.fit(
-                train,
-                cfg["steps"],
-                cfg["batch_size"],
-                cfg["lr"],
-                args.seed,
-                progress=progress,
-                rotate=cfg.get("rotate", False),
-                speed_range=cfg.get("speed_range"),
-                retries=cfg.get("retries", 0),
-                neighbours=around.get("train"),
-            )
-            last, best, _ = loss_rise(history)
-            fitted = {
-                "train_s": time.perf_counter() - start,
-                "first_loss": history[0]["loss"],
-                "final_loss": history[-1]["loss"],
-                # means over 100 steps: a last mean far above the best says the run diverged
-                "last_loss_mean": last,
-                "best_loss_mean": best,
-                "trained_lr": max(step["lr"] for step in history),  # below --lr where a retry trained it
-            }
-            if saved_model is not None:
-                forecaster.save(saved_model[0], training=saved_model[1], **fitted)
-                save_history(history, saved_model[0])
-        else:
-            print(f"[{label}] re-scoring the model saved in {saved_model[0]}", flush=True)
+        forecaster, fitted = fitted_forecaster(
+            method, train, obs, args, cfg, frame, saved_model, around, overrides
+        )
         row.update(fitted)
         temperatures = list(dict.fromkeys(args.temperature))
         grid = [(g, t) for t in temperatures for g in dict.fromkeys(args.guidance)]
@@ -514,13 +512,106 @@ def evaluate_method(
     return row
 
 
+def fitted_forecaster(
+    method: str,
+    train: Tensor,
+    obs: int,
+    args: argparse.Namespace,
+    cfg: dict,
+    frame: str | None,
+    saved_model: tuple[Path, dict] | None,
+    around: dict[str, Tensor],
+    overrides: dict,
+) -> tuple[Forecaster, dict]:
+    """The row's model and its training record: fitted (or, under ``--reuse``, loaded from
+    ``saved_model``), then, where ``cfg["tune"]`` asks, its sampler tuned on its best of K draws.
+
+    The fitted model is saved at ``saved_model[0]`` with the settings that do not include the
+    tuning, the tuned one beside it (``<stem>.tuned.pt``) with all of them, so a run that adds or
+    changes the tuning starts from the fitted model instead of fitting it again."""
+    progress = not args.no_progress
+    tune = cfg.get("tune")
+    tuned_model = None
+    if saved_model is not None and tune:
+        tuned_model = (saved_model[0].with_suffix(".tuned.pt"), saved_model[1])
+        saved_model = (saved_model[0], fit_settings(saved_model[1]))
+    if args.reuse and tuned_model is not None:
+        forecaster, fitted = load_fitted(tuned_model)
+        if forecaster is not None:
+            print(f"[{method}] re-scoring the model saved in {tuned_model[0]}", flush=True)
+            return forecaster, fitted
+    forecaster, fitted = load_fitted(saved_model) if args.reuse else (None, {})
+    if forecaster is None:
+        channels, length = train.shape[1], train.shape[2]
+        torch.manual_seed(args.seed)  # initial weights too: a row must not depend on the rows before it
+        forecaster = build(method, channels, obs, length - obs, cfg, frame, **overrides)
+        start = time.perf_counter()
+        history = forecaster.fit(
+            train,
+            cfg["steps"],
+            cfg["batch_size"],
+            cfg["lr"],
+            args.seed,
+            progress=progress,
+            rotate=cfg.get("rotate", False),
+            speed_range=cfg.get("speed_range"),
+            retries=cfg.get("retries", 0),
+            neighbours=around.get("train"),
+        )
+        last, best, _ = loss_rise(history)
+        fitted = {
+            "train_s": time.perf_counter() - start,
+            "first_loss": history[0]["loss"],
+            "final_loss": history[-1]["loss"],
+            # means over 100 steps: a last mean far above the best says the run diverged
+            "last_loss_mean": last,
+            "best_loss_mean": best,
+            "trained_lr": max(step["lr"] for step in history),  # below --lr where a retry trained it
+        }
+        if saved_model is not None:
+            forecaster.save(saved_model[0], training=saved_model[1], **fitted)
+            save_history(history, saved_model[0])
+    elif not tune:
+        print(f"[{method}] re-scoring the model saved in {saved_model[0]}", flush=True)
+    if not tune:
+        return forecaster, fitted
+    print(
+        f"[{method}] tuning the sampler on its best of {tune['k']} draws, {tune['steps']} steps", flush=True
+    )
+    start = time.perf_counter()
+    history = forecaster.tune_best_of(
+        train,
+        tune["steps"],
+        tune["k"],
+        tune["batch_size"],
+        tune["lr"],
+        tune["sample_steps"],
+        args.seed,
+        progress=progress,
+        rotate=cfg.get("rotate", False),
+        neighbours=around.get("train"),
+    )
+    window = min(100, len(history))
+    fitted = {
+        **fitted,
+        "tune_s": time.perf_counter() - start,
+        # the min-of-K loss (metres) over the first and the last steps: what the tuning gained in training
+        "tune_first_loss_mean": sum(r["loss"] for r in history[:window]) / window,
+        "tune_last_loss_mean": sum(r["loss"] for r in history[-window:]) / window,
+    }
+    if tuned_model is not None:
+        forecaster.save(tuned_model[0], training=tuned_model[1], **fitted)
+        save_history(history, tuned_model[0])
+    return forecaster, fitted
+
+
 def save_history(history: list[dict[str, float]], model_path: Path) -> None:
     """The training's per-step losses beside its model (``<stem>.history.json``) and their curves
     (``<stem>.losses.png``, running means over 100 steps), to see whether and where a run diverged."""
     from lerobot_sfm import viz
 
     model_path.with_suffix(".history.json").write_text(json.dumps(history) + "\n")
-    keys = ("loss", "psi_rec", "psi_flow", "flow", "residual", "endpoint")
+    keys = ("loss", "psi_rec", "psi_flow", "flow", "residual", "endpoint", "min_ade", "min_fde")
     viz.plot_losses(history, model_path.with_suffix(".losses.png"), keys=keys, smooth=100)
 
 
@@ -532,6 +623,7 @@ def load_fitted(saved_model: tuple[Path, dict] | None) -> tuple[Forecaster | Non
     if extra.get("training") != saved_model[1]:
         return None, {}
     kept = ("train_s", "first_loss", "final_loss", "last_loss_mean", "best_loss_mean", "trained_lr")
+    kept += ("tune_s", "tune_first_loss_mean", "tune_last_loss_mean")
     return forecaster, {k: extra[k] for k in kept if k in extra}  # older files lack the means
 
 

@@ -7,6 +7,7 @@ Markdown table, not the numbers themselves (those come from the full runs).
 
 import json
 import math
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -401,6 +402,30 @@ def test_bench_rescores_saved_models_when_only_the_sampling_changes(shared_data,
     printed = []
     run_script("bench_eth_ucy.py", out, *args, "--methods", "sfm", "--seed", "1", stdout=printed)
     assert "re-scoring" not in printed[0]
+
+
+def test_bench_tunes_the_saved_fit_on_its_best_of_k_without_fitting_again(shared_data, tmp_path):
+    """--tune-steps starts from the model a run without it saved, and keeps the tuned one beside it."""
+    out, args = tmp_path / "b2", ["--root", str(shared_data / "eth_ucy"), "--scenes", "eth", "--reuse"]
+    args += ["--methods", "sfm", "dense"]
+    first, _ = run_script("bench_eth_ucy.py", out, *args)
+    shutil.rmtree(out / "rows")  # the rows' settings differ (the tuning); the fitted models' do not
+    printed = []
+    tuned, _ = run_script("bench_eth_ucy.py", out, *args, "--tune-steps", "5", stdout=printed)
+    assert printed[0].count("tuning the sampler on its best of 20 draws, 2 steps") == 2  # --smoke: 2 steps
+    before = {r["method"]: r for r in first["results"]}
+    for row in tuned["results"]:
+        assert row["train_s"] == before[row["method"]]["train_s"]  # the saved fit, not a new one
+        assert row["tune_s"] > 0 and row["tune_first_loss_mean"] > 0
+        loaded, extra = Forecaster.load(out / "models" / f"eth__{row['method']}.tuned.pt")
+        assert loaded.config.sample_steps == 2 and extra["training"]["cfg"]["tune"]["k"] == 20
+        assert len(json.loads((out / "models" / f"eth__{row['method']}.tuned.history.json").read_text())) == 2
+    printed = []  # a rerun re-scores the tuned models
+    again, _ = run_script(
+        "bench_eth_ucy.py", out, *args, "--tune-steps", "5", "--temperature", "1.0", "1.5", stdout=printed
+    )
+    assert printed[0].count(".tuned.pt") == 2 and "tuning the sampler" not in printed[0]
+    assert [r["tune_s"] for r in again["results"]] == [r["tune_s"] for r in tuned["results"]]
 
 
 def test_bench_frame_options_reach_the_saved_models(shared_data, tmp_path):

@@ -339,3 +339,43 @@ def test_a_forecaster_with_neighbours_learns_what_only_they_tell():
         guess = f.predict(windows[test, :, :8], 1, deterministic=True, neighbours=given(test))
         errors[k] = float(fde(guess[:, 0], windows[test, :, 8:]).mean())
     assert errors[1] < 0.5 * errors[0], errors  # with no neighbours the direction is a guess
+
+
+def test_best_of_k_tuning_lowers_the_held_out_best_of_k_error(lasa_windows, tmp_path):
+    """The sampler trained on its own best of 4 draws (``tune_best_of``) forecasts held-out LASA demos
+    better by that metric than the flow-matching fit it starts from, and keeps its tuned step count."""
+    train, test = lasa_windows
+    torch.manual_seed(0)
+    f = Forecaster(2, 8, 12, method="dense", dim=32, depth=1, sample_steps=10)
+    f.fit(train, steps=150, batch_size=32, progress=False)
+
+    def held_out() -> float:
+        torch.manual_seed(1)
+        return float(min_ade(f.predict(test[..., :8], 4), test[..., 8:]).mean())
+
+    f.config.sample_steps = 2
+    before = held_out()
+    history = f.tune_best_of(train, steps=150, k=4, batch_size=32, lr=1e-3, sample_steps=2, progress=False)
+    after = held_out()
+    assert set(history[0]) >= {"loss", "min_ade", "min_fde"}
+    assert after < 0.8 * before, (before, after)
+    f.save(tmp_path / "tuned.pt")
+    assert Forecaster.load(tmp_path / "tuned.pt")[0].config.sample_steps == 2
+
+
+def test_best_of_k_tuning_keeps_sfms_dictionary_and_checks_its_input(lasa_windows):
+    train, test = lasa_windows
+    f = tiny_fitted(train, "sfm", residual=True)
+    atoms = {k: v.clone() for k, v in f.model.dictionary.state_dict().items()}
+    flow = f.model.velocity.head.weight.clone()
+    f.tune_best_of(train, steps=3, k=3, batch_size=4, lr=1e-2, sample_steps=2, rotate=True, progress=False)
+    for k, v in f.model.dictionary.state_dict().items():
+        assert torch.equal(v, atoms[k]), k  # every forecast is still a composition of the fitted atoms
+    assert all(p.requires_grad for p in f.model.dictionary.parameters())  # given back for fit()
+    assert not torch.equal(f.model.velocity.head.weight, flow)  # the flow learned through the events
+    with pytest.raises(ValueError, match="k must be >= 2"):
+        f.tune_best_of(train, steps=1, k=1)
+    with pytest.raises(ValueError, match="call fit"):
+        Forecaster(2, 8, 12, method="dense", dim=16, depth=1).tune_best_of(train, steps=1)
+    with pytest.raises(ValueError, match="reads no neighbours"):
+        f.tune_best_of(train, steps=1, neighbours=around(train))

@@ -99,6 +99,26 @@ def test_sampling_gives_binary_placements_and_real_compositions(sampler):
     assert samples.shape == (3, 4, 2, 16)
 
 
+def test_samples_with_gradients_are_the_same_samples_and_reach_the_flow():
+    """``grad=True`` (best-of-K tuning) draws exactly what sampling draws, and its thresholded events
+    pass the gradient straight through to the flow's weights; without it nothing is recorded."""
+    _, cond = batch(3)
+    for model, rows in (
+        (small_model().eval(), 8),
+        (DenseFlowModel(DenseFlowConfig(2, 16, cond_dim=4, dim=32, depth=1, heads=2)).eval(), 2),
+    ):
+        noise = torch.randn(6, rows, 16)
+        plain = model.generate(cond, 2, noise=noise, steps=3)
+        assert not plain.requires_grad
+        tracked = model.generate(cond, 2, noise=noise, steps=3, grad=True)
+        torch.testing.assert_close(tracked.detach(), plain)
+        tracked.pow(2).sum().backward()
+        head = model.velocity.head.weight.grad  # zero-initialised, so only a real gradient moves it
+        assert head is not None and head.abs().sum() > 0
+    with pytest.raises(ValueError, match="grad=True needs placement='encoder'"):
+        small_model(placement="tiling").eval().generate(cond, 2, steps=3, grad=True)
+
+
 def test_guidance_costs_two_network_calls_a_step_and_follows_its_formula():
     from lerobot_sfm.flow import guided
 
