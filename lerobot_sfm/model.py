@@ -727,87 +727,65 @@ class SFMModel(nn.Module):
         on the samples themselves (best-of-K tuning).
         """
         with torch.set_grad_enabled(grad):
-            return self._sample_placement(
-                cond,
-                num_samples,
-                grad,
-                start,
-                start_weight,
-                continuity,
-                target,
-                target_weight,
-                each_step,
-                options,
-            )
+            if grad and self.config.placement == "tiling":
+                raise ValueError(
+                    "the tiling's chain is a discrete search with no gradient: grad=True needs "
+                    "placement='encoder' (or 'table')"
+                )
+            if start_weight < 0 or continuity < 0 or target_weight < 0:
+                raise ValueError(
+                    f"start_weight, continuity and target_weight must be >= 0, got {start_weight}, {continuity}, "
+                    f"{target_weight}"
+                )
+            if (
+                start_weight or continuity or target_weight or each_step
+            ) and self.config.placement != "tiling":
+                raise ValueError(
+                    "start_weight, continuity, target_weight and each_step decode the tiling's chain: use "
+                    "placement='tiling'"
+                )
+            if target_weight and target is None:
+                raise ValueError("target_weight prices the chain against a target trajectory: pass target")
+            if self.config.placement != "tiling":
+                with self.dictionary.frozen():  # the atoms do not change between network steps
+                    z1, onsets = sample_flow(self, self.dictionary.num_atoms, cond, num_samples, **options)
+                return one_per_onset(binarize(z1) * onsets, z1)  # binarize: z1 > 0.5, straight-through
+            with self.dictionary.frozen():
+                d = self.dictionary
+                atoms, widths = d.effective_atoms(), d.integer_widths()
+                transition = continuity * continuity_costs(atoms, widths) if continuity else None
+                batch = options.get("batch_size") or (cond.shape[0] if cond is not None else 1)
+                first_gap = None
+                if start is not None and start_weight:
+                    if start.shape != (batch, self.config.channels):
+                        raise ValueError(
+                            f"start must be (B, {self.config.channels}), got {tuple(start.shape)}"
+                        )
+                    first = event_ends(atoms, widths)[0]  # (M, C)
+                    gap = first[None] - start.to(atoms).repeat_interleave(num_samples, dim=0)[:, None]
+                    first_gap = start_weight * gap.pow(2).sum(-1)  # (B * num_samples, M)
+                target_cost = None
+                if target_weight:
+                    shape = (batch, self.config.channels, self.config.length)
+                    if tuple(target.shape) != shape:
+                        raise ValueError(f"target must be {shape}, got {tuple(target.shape)}")
+                    target = target.to(atoms).repeat_interleave(num_samples, dim=0)
+                    inside = torch.ones(target.shape[0], target.shape[2], device=target.device)
+                    target_cost = target_weight * chain_event_costs(target, inside, atoms, widths)
 
-    def _sample_placement(
-        self,
-        cond,
-        num_samples,
-        grad,
-        start,
-        start_weight,
-        continuity,
-        target,
-        target_weight,
-        each_step,
-        options,
-    ) -> Tensor:
-        if grad and self.config.placement == "tiling":
-            raise ValueError(
-                "the tiling's chain is a discrete search with no gradient: grad=True needs "
-                "placement='encoder' (or 'table')"
-            )
-        if start_weight < 0 or continuity < 0 or target_weight < 0:
-            raise ValueError(
-                f"start_weight, continuity and target_weight must be >= 0, got {start_weight}, {continuity}, "
-                f"{target_weight}"
-            )
-        if (start_weight or continuity or target_weight or each_step) and self.config.placement != "tiling":
-            raise ValueError(
-                "start_weight, continuity, target_weight and each_step decode the tiling's chain: use "
-                "placement='tiling'"
-            )
-        if target_weight and target is None:
-            raise ValueError("target_weight prices the chain against a target trajectory: pass target")
-        if self.config.placement != "tiling":
-            with self.dictionary.frozen():  # the atoms do not change between network steps
-                z1, onsets = sample_flow(self, self.dictionary.num_atoms, cond, num_samples, **options)
-            return one_per_onset(binarize(z1) * onsets, z1)  # binarize: z1 > 0.5, straight-through
-        with self.dictionary.frozen():
-            d = self.dictionary
-            atoms, widths = d.effective_atoms(), d.integer_widths()
-            transition = continuity * continuity_costs(atoms, widths) if continuity else None
-            batch = options.get("batch_size") or (cond.shape[0] if cond is not None else 1)
-            first_gap = None
-            if start is not None and start_weight:
-                if start.shape != (batch, self.config.channels):
-                    raise ValueError(f"start must be (B, {self.config.channels}), got {tuple(start.shape)}")
-                first = event_ends(atoms, widths)[0]  # (M, C)
-                gap = first[None] - start.to(atoms).repeat_interleave(num_samples, dim=0)[:, None]
-                first_gap = start_weight * gap.pow(2).sum(-1)  # (B * num_samples, M)
-            target_cost = None
-            if target_weight:
-                shape = (batch, self.config.channels, self.config.length)
-                if tuple(target.shape) != shape:
-                    raise ValueError(f"target must be {shape}, got {tuple(target.shape)}")
-                target = target.to(atoms).repeat_interleave(num_samples, dim=0)
-                inside = torch.ones(target.shape[0], target.shape[2], device=target.device)
-                target_cost = target_weight * chain_event_costs(target, inside, atoms, widths)
+                def nearest_chain(z: Tensor, inside: Tensor) -> Tensor:
+                    # trained on chains only: the legal chain nearest z in squared distance
+                    # (choosing event e changes ||R - z||^2 by 1 - 2 z[e])
+                    cost = 1 - 2 * z
+                    if target_cost is not None:
+                        cost = cost + target_cost
+                    if first_gap is not None:
+                        cost = torch.cat([cost[:, :, :1] + first_gap[..., None], cost[:, :, 1:]], dim=2)
+                    return best_chain(cost, inside[:, 0] > 0, widths, transition)
 
-            def nearest_chain(z: Tensor, inside: Tensor) -> Tensor:
-                # trained on chains only: the legal chain nearest z in squared distance
-                # (choosing event e changes ||R - z||^2 by 1 - 2 z[e])
-                cost = 1 - 2 * z
-                if target_cost is not None:
-                    cost = cost + target_cost
-                if first_gap is not None:
-                    cost = torch.cat([cost[:, :, :1] + first_gap[..., None], cost[:, :, 1:]], dim=2)
-                return best_chain(cost, inside[:, 0] > 0, widths, transition)
-
-            snap = nearest_chain if each_step else None
-            z1, onsets = sample_flow(self, d.num_atoms, cond, num_samples, snap=snap, **options)
-            return nearest_chain(z1, onsets)
+                snap = nearest_chain if each_step else None
+                z1, onsets = sample_flow(self, d.num_atoms, cond, num_samples, snap=snap, **options)
+                return nearest_chain(z1, onsets)
 
     def generate(
         self, cond: Tensor | None = None, num_samples: int = 1, grad: bool = False, **kwargs
