@@ -17,8 +17,10 @@ under ``--out`` and prints the table, and keeps every fitted model in ``<out>/mo
 not retrained, by a ``--reuse`` run that changes only the sampling: ``--guidance``, ``--temperature``,
 ``--samples``, ``--pool``). ``--pool N`` draws N samples per window and scores ``--samples``
 representatives of them (k-means medoids; ``--keep distinct``: the first distinct draws, sampling
-without replacement; no ground truth is read). Evaluation runs in chunks of
-``--eval-batch`` windows (UNIV).
+without replacement; no ground truth is read). ``--tune-steps N`` then trains each fitted sampler
+N steps on its own best of ``--samples`` draws of the training windows (``Forecaster.tune_best_of``,
+the variety loss / IMLE objective; a fitted model saved by a run without it is tuned, not fitted
+again). Evaluation runs in chunks of ``--eval-batch`` windows (UNIV).
 
 The helpers below are shared with ``bench_3d.py`` and ``bench_ablations.py`` (same folder).
 """
