@@ -426,6 +426,13 @@ def test_bench_tunes_the_saved_fit_on_its_best_of_k_without_fitting_again(shared
     )
     assert printed[0].count(".tuned.pt") == 2 and "tuning the sampler" not in printed[0]
     assert [r["tune_s"] for r in again["results"]] == [r["tune_s"] for r in tuned["results"]]
+    # the picture of the fitted and the tuned sampler's draws on the same windows
+    models = [str(out / "models" / name) for name in ("eth__sfm.pt", "eth__sfm.tuned.pt")]
+    cmd = [sys.executable, str(REPO / "scripts" / "plot_b2_forecasts.py"), *models, "--scene", "eth"]
+    cmd += ["--root", str(shared_data / "eth_ucy"), "--panels", "2", "--out", str(tmp_path / "draws.png")]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=REPO)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert proc.stdout.count("m on the 2 windows drawn") == 2 and (tmp_path / "draws.png").stat().st_size > 0
 
 
 def test_bench_frame_options_reach_the_saved_models(shared_data, tmp_path):

@@ -1,0 +1,67 @@
+"""Saved B2 forecasters side by side: each one's best-of-20 draws on the same test windows, one picture.
+
+Models saved by ``scripts/bench_eth_ucy.py`` (``<out>/models/<scene>__<method>[.tuned].pt``) of one
+scene, drawn on the test windows where the first model's minADE is largest (or, with ``--spread``, on
+evenly spread ones), each model's draws in its own colour so their spreads can be compared::
+
+    .venv/bin/python scripts/plot_b2_forecasts.py runs/b2_tune/eth/models/eth__sfm{,.tuned}.pt \\
+        --scene eth --out docs/img/b2_eth_tuned.png
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def main(argv: list[str] | None = None) -> int:
+    from lerobot_sfm import viz
+    from lerobot_sfm.data.eth_ucy import FRAME_STEP, OBS, PRED, read_eth_ucy, tracks_to_windows
+    from lerobot_sfm.forecast import Forecaster
+    from lerobot_sfm.metrics import min_ade
+
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("models", type=Path, nargs="+", help="Forecasters saved by bench_eth_ucy.py")
+    p.add_argument("--scene", required=True)
+    p.add_argument("--root", type=Path, default=REPO.parent / "shared" / "data" / "eth_ucy")
+    p.add_argument("--out", type=Path, required=True, help="the picture (.png)")
+    p.add_argument("--panels", type=int, default=5, help="windows drawn")
+    p.add_argument("--spread", action="store_true", help="evenly spread windows instead of the hardest")
+    p.add_argument("--seed", type=int, default=7)
+    args = p.parse_args(argv)
+    windows = tracks_to_windows(read_eth_ucy(args.scene, "test", args.root), OBS + PRED, 1, FRAME_STEP)[0]
+    observed, future = windows[..., :OBS], windows[..., OBS:]
+    loaded = []
+    for path in args.models:
+        forecaster, _ = Forecaster.load(path)
+        if forecaster.neighbours:
+            raise SystemExit(f"{path} reads neighbours: this picture draws forecasters without them")
+        loaded.append((path, forecaster))
+    if args.spread:
+        pick = torch.linspace(0, len(windows) - 1, args.panels).long()
+    else:  # the first model's worst windows: where a change of sampler has the most to show
+        torch.manual_seed(args.seed)
+        first = torch.cat(
+            [loaded[0][1].predict(observed[i : i + 64], 20) for i in range(0, len(windows), 64)]
+        )
+        pick = min_ade(first, future).argsort(descending=True)[: args.panels]
+    drawn = {}
+    for i, (path, forecaster) in enumerate(loaded):
+        torch.manual_seed(args.seed)
+        draws = forecaster.predict(observed[pick], 20)
+        score = float(min_ade(draws, future[pick]).mean())
+        drawn[f"{i + 1}: {path.name} ({score:.2f} m)"] = draws
+        print(f"{path}: minADE {score:.3f} m on the {len(pick)} windows drawn", flush=True)
+    title = f"{args.scene}: 20 draws of each model (minADE on these windows)"
+    viz.plot_forecasts(observed[pick], future[pick], drawn, args.out, max_panels=args.panels, title=title)
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
