@@ -490,6 +490,7 @@ class Forecaster:
         progress: bool = True,
         rotate: bool = False,
         neighbours: Tensor | None = None,
+        per_pace: bool = False,
     ) -> list[dict[str, float]]:
         """After :meth:`fit`: train the sampler on its own best of ``k`` draws (physical windows
         ``(N, C, T_obs + T_pred)``).
@@ -506,6 +507,9 @@ class Forecaster:
         straight-through gradients, where to place them, and the residual correction what to add.
         ``sample_steps`` becomes the config's, so :meth:`predict` samples as tuned. ``rotate``
         turns every window (and its neighbours) about its anchor by a random angle, as in :meth:`fit`.
+        ``per_pace`` (with ``pace``) measures each window's distances in units of its walker's own
+        pace (the factor :meth:`canonical` divides it by) instead of metres, so a slow walker's miss
+        weighs as much as a fast one's.
         """
         if self.scale is None:
             raise ValueError("tune_best_of tunes a fitted sampler: call fit() first")
@@ -518,6 +522,10 @@ class Forecaster:
             self.config.sample_steps = sample_steps
         if rotate and self.config.channels < 2:
             raise ValueError(f"rotate needs at least 2 coordinates (a plane), got {self.config.channels}")
+        if per_pace and not self.pace:
+            raise ValueError(
+                "per_pace measures distances in each walker's pace: make the Forecaster with pace=True"
+            )
         self.neighbour_frame(neighbours, windows[:1, :, : self.obs_len])  # the same errors as predict's
         torch.manual_seed(seed)
         gen = torch.Generator().manual_seed(seed + 1)
@@ -541,6 +549,8 @@ class Forecaster:
                     )
             futures = self.draw(w[..., : self.obs_len], k, neighbours=around, grad=True)
             dist = (futures - w[:, None, :, self.obs_len :]).pow(2).sum(2).clamp(min=1e-12).sqrt()
+            if per_pace:
+                dist = dist / self.canonical(w[..., : self.obs_len])[1][:, None, None]
             min_ade, min_fde = dist.mean(-1).amin(1), dist[..., -1].amin(1)
             return min_ade + min_fde, {"min_ade": min_ade, "min_fde": min_fde}
 

@@ -82,6 +82,11 @@ def add_common_args(p: argparse.ArgumentParser, default_steps: int = 3000) -> No
         help="Euler steps of the tuned sampler (it then samples with them at evaluation too)",
     )
     p.add_argument("--tune-batch-size", type=int, default=32, help="windows per step of --tune-steps")
+    p.add_argument(
+        "--tune-per-pace",
+        action="store_true",
+        help="with --pace: --tune-steps measures each window's misses in its walker's own pace, not metres",
+    )
     p.add_argument("--frame", default="displacement", choices=("displacement", "position"))
     p.add_argument("--dim", type=int, default=None, help="flow transformer width (sfm and dense)")
     p.add_argument("--depth", type=int, default=None, help="flow transformer blocks (sfm and dense)")
@@ -229,6 +234,8 @@ def settings(args: argparse.Namespace) -> dict:
             "sample_steps": args.tune_sample_steps,
             "batch_size": min(args.tune_batch_size, 4) if args.smoke else args.tune_batch_size,
         }
+        if args.tune_per_pace:  # only when asked: models tuned before the option existed stay reusable
+            cfg["tune"]["per_pace"] = True
     return cfg
 
 
@@ -592,6 +599,7 @@ def fitted_forecaster(
         progress=progress,
         rotate=cfg.get("rotate", False),
         neighbours=around.get("train"),
+        per_pace=tune.get("per_pace", False),
     )
     window = min(100, len(history))
     fitted = {

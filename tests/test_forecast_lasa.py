@@ -379,3 +379,24 @@ def test_best_of_k_tuning_keeps_sfms_dictionary_and_checks_its_input(lasa_window
         Forecaster(2, 8, 12, method="dense", dim=16, depth=1).tune_best_of(train, steps=1)
     with pytest.raises(ValueError, match="reads no neighbours"):
         f.tune_best_of(train, steps=1, neighbours=around(train))
+
+
+def test_best_of_k_tuning_per_pace_weighs_each_miss_by_the_walkers_own_pace(lasa_windows):
+    """With ``per_pace`` a window's best-of-k miss is its miss in metres over its pace factor: the same
+    first draws (same seed, one window a step), the distance divided by what the frame divides it by."""
+    train, _ = lasa_windows
+    first = {}
+    for per_pace in (False, True):
+        torch.manual_seed(0)  # the same initial weights both times
+        f = tiny_fitted(train, "dense", pace=True)
+        history = f.tune_best_of(
+            train, steps=1, k=3, batch_size=1, sample_steps=2, per_pace=per_pace, progress=False
+        )
+        first[per_pace] = history[0]["min_ade"]
+    # tune_best_of's first batch, and that window's pace factor (not 1, or the check says nothing)
+    idx = torch.randint(len(train), (1,), generator=torch.Generator().manual_seed(1))
+    factor = float(f.canonical(train[idx, :, :8])[1])
+    assert factor != pytest.approx(1.0, abs=0.05)
+    assert first[True] == pytest.approx(first[False] / factor, rel=1e-5)
+    with pytest.raises(ValueError, match="pace=True"):
+        tiny_fitted(train, "dense").tune_best_of(train, steps=1, per_pace=True)
