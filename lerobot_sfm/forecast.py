@@ -481,10 +481,10 @@ class Forecaster:
     def tune_best_of(
         self,
         windows: Tensor,
-        steps: int = 300,
+        steps: int = 600,
         k: int = 20,
         batch_size: int = 32,
-        lr: float = 1e-4,
+        lr: float = 2e-4,
         sample_steps: int | None = None,
         seed: int = 0,
         progress: bool = True,
@@ -510,6 +510,10 @@ class Forecaster:
         ``per_pace`` (with ``pace``) measures each window's distances in units of its walker's own
         pace (the factor :meth:`canonical` divides it by) instead of metres, so a slow walker's miss
         weighs as much as a fast one's.
+
+        Measured on B2 (``docs/benchmarks.md``, 600 steps at lr 2e-4 after the pace table's fits):
+        sfm's average falls from 0.341/0.587 to 0.313/0.542 m (ETH, UNIV and ZARA1 better, HOTEL
+        and ZARA2 slightly worse, and dense's rows move the same way); ``per_pace`` changes nothing there.
         """
         if self.scale is None:
             raise ValueError("tune_best_of tunes a fitted sampler: call fit() first")
@@ -526,7 +530,12 @@ class Forecaster:
             raise ValueError(
                 "per_pace measures distances in each walker's pace: make the Forecaster with pace=True"
             )
-        self.neighbour_frame(neighbours, windows[:1, :, : self.obs_len])  # the same errors as predict's
+        if neighbours is not None and len(neighbours) != len(windows):
+            raise ValueError(
+                f"neighbours must hold one row per training window ({len(windows)}), got {len(neighbours)}"
+            )
+        first = None if neighbours is None else neighbours[:1]
+        self.neighbour_frame(first, windows[:1, :, : self.obs_len])  # the same errors as predict's
         torch.manual_seed(seed)
         gen = torch.Generator().manual_seed(seed + 1)
         turns = torch.Generator().manual_seed(seed + 2)
@@ -541,12 +550,10 @@ class Forecaster:
                 anchor = w[:, :, self.anchor_index, None]
                 turn = torch.rand(batch_size, generator=turns) * 2 * math.pi
                 w = rotate_plane(w - anchor, turn) + anchor
-                if around is not None:
-                    kk = around.shape[1]
+                if around is not None:  # the neighbours turn about the same anchor
                     rel = (around - anchor[:, None]).flatten(0, 1)
-                    around = (
-                        rotate_plane(rel, turn.repeat_interleave(kk)).view(around.shape) + anchor[:, None]
-                    )
+                    turned = rotate_plane(rel, turn.repeat_interleave(around.shape[1]))
+                    around = turned.view(around.shape) + anchor[:, None]
             futures = self.draw(w[..., : self.obs_len], k, neighbours=around, grad=True)
             dist = (futures - w[:, None, :, self.obs_len :]).pow(2).sum(2).clamp(min=1e-12).sqrt()
             if per_pace:

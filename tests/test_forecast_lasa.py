@@ -400,3 +400,29 @@ def test_best_of_k_tuning_per_pace_weighs_each_miss_by_the_walkers_own_pace(lasa
     assert first[True] == pytest.approx(first[False] / factor, rel=1e-5)
     with pytest.raises(ValueError, match="pace=True"):
         tiny_fitted(train, "dense").tune_best_of(train, steps=1, per_pace=True)
+
+
+def test_best_of_k_tuning_turns_the_neighbours_with_their_window(lasa_windows):
+    """``rotate`` turns each window and its neighbours about the window's anchor by one angle: in the
+    heading frame the context the sampler sees is then the unturned window's."""
+    train, _ = lasa_windows
+    nb = around(train)
+    f = Forecaster(2, 8, 12, method="dense", dim=16, depth=1, heading=True, neighbours=3)
+    f.fit(train, steps=3, batch_size=8, progress=False, neighbours=nb)
+    seen, draw = [], f.draw
+    f.draw = lambda observed, k, neighbours=None, grad=False: (
+        seen.append((observed, neighbours)) or draw(observed, k, neighbours=neighbours, grad=grad)
+    )
+    f.tune_best_of(train, steps=1, k=2, batch_size=4, rotate=True, neighbours=nb, progress=False)
+    idx = torch.randint(len(train), (4,), generator=torch.Generator().manual_seed(1))  # its first batch
+    turned, turned_nb = seen[0]
+    assert not torch.allclose(turned, train[idx, :, :8], atol=1e-3)
+
+    def context(observed, neighbours):
+        return f.encode(torch.cat([observed, observed[..., -1:].expand(-1, -1, 12)], -1), neighbours)[2]
+
+    torch.testing.assert_close(
+        context(turned, turned_nb), context(train[idx, :, :8], nb[idx]), atol=1e-4, rtol=1e-4
+    )
+    with pytest.raises(ValueError, match="one row per training window"):
+        f.tune_best_of(train, steps=1, neighbours=nb[:5])
