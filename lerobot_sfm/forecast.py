@@ -520,10 +520,8 @@ class Forecaster:
         if k < 2:
             raise ValueError(f"k must be >= 2 (the draws the best is taken over), got {k}")
         self._check(windows, self.obs_len + self.pred_len, "training windows")
-        if sample_steps is not None:
-            if sample_steps < 1:
-                raise ValueError(f"sample_steps must be >= 1, got {sample_steps}")
-            self.config.sample_steps = sample_steps
+        if sample_steps is not None and sample_steps < 1:
+            raise ValueError(f"sample_steps must be >= 1, got {sample_steps}")
         if rotate and self.config.channels < 2:
             raise ValueError(f"rotate needs at least 2 coordinates (a plane), got {self.config.channels}")
         if per_pace and not self.pace:
@@ -536,6 +534,8 @@ class Forecaster:
             )
         first = None if neighbours is None else neighbours[:1]
         self.neighbour_frame(first, windows[:1, :, : self.obs_len])  # the same errors as predict's
+        if sample_steps is not None:  # set once the input is known to be good: a refused call changes nothing
+            self.config.sample_steps = sample_steps
         torch.manual_seed(seed)
         gen = torch.Generator().manual_seed(seed + 1)
         turns = torch.Generator().manual_seed(seed + 2)
