@@ -29,6 +29,9 @@ TASK = "Push the T-shaped block onto the T-shaped target."
 # tests/test_augment.py checks both against gym-pusht's own keypoints of mirrored poses.
 MIRROR_LINE = (256.0, 256.0, -1.0, 1.0)
 MIRROR_KEYPOINT_ORDER = (1, 0, 3, 2, 5, 4, 7, 6)
+# The T's own frame for ``SFMConfig.object_frame``: x along its crossbar's top edge, from keypoint 0
+# to keypoint 1 (120 px apart, whatever the pose).
+OBJECT_FRAME_KEYPOINTS = (0, 1)
 
 
 def shared_data_dir() -> Path:

@@ -72,6 +72,12 @@ class SFMConfig(PreTrainedConfig):
             each slot (the left corner of a symmetric object becomes the right one); PushT's T is
             ``MIRROR_KEYPOINT_ORDER``, ``[1, 0, 3, 2, 5, 4, 7, 6]``. Default None (each point keeps its slot).
         mirror_prob: probability that a training sample is mirrored. Default 0.5.
+        object_frame: ``[i, j]``, two keypoints of the environment state's 2-D points that fix an
+            object's frame (origin at the points' mean, x from point ``i`` to point ``j``): the context
+            also gets the agent's position (the state's first two coordinates) in that frame, in the
+            state's normalized units, for each observation step (``lerobot_sfm.object_frame``). PushT's
+            T is ``lerobot_sfm.data.pusht.OBJECT_FRAME_KEYPOINTS``, ``[0, 1]``. Needs the dataset's stats
+            at construction, as lerobot-train passes them. Default None (world coordinates only).
         guidance: guidance scale at sampling, 1 = none. Default 1.0.
         sample_steps: ODE steps at sampling. Default 10.
         sampler: ``"euler"`` or ``"heun"``. Default ``"euler"``.
@@ -200,6 +206,7 @@ class SFMConfig(PreTrainedConfig):
     mirror_line: list[float] | None = None
     mirror_keypoint_order: list[int] | None = None
     mirror_prob: float = 0.5
+    object_frame: list[int] | None = None
     guidance: float = 1.0
     sample_steps: int = 10
     sampler: str = "euler"
@@ -283,6 +290,13 @@ class SFMConfig(PreTrainedConfig):
         elif self.mirror_keypoint_order is not None:
             raise ValueError(
                 "mirror_keypoint_order orders the points mirrored about mirror_line: set mirror_line too"
+            )
+        if self.object_frame is not None and (
+            len(self.object_frame) != 2 or min(self.object_frame) < 0 or len(set(self.object_frame)) != 2
+        ):
+            raise ValueError(
+                f"object_frame is two distinct keypoint indices [i, j] (x from point i to point j), got "
+                f"{list(self.object_frame)}; PushT's is [0, 1]"
             )
         if self.decode_continuity < 0 or self.decode_start < 0:
             raise ValueError(
@@ -404,6 +418,8 @@ class SFMConfig(PreTrainedConfig):
             )
         if self.mirror_line is not None:
             self._validate_mirror_features()
+        if self.object_frame is not None:
+            self._validate_object_frame_features()
         shapes = {tuple(ft.shape) for ft in self.image_features.values()}
         if len(shapes) > 1:
             raise ValueError(f"all image features must have one shape, got {sorted(shapes)}")
@@ -433,6 +449,27 @@ class SFMConfig(PreTrainedConfig):
                     f"mirror_keypoint_order must be a permutation of the environment state's {points} points "
                     f"(0..{points - 1}), got {list(order)}"
                 )
+
+    def _validate_object_frame_features(self) -> None:
+        state, env = self.robot_state_feature, self.env_state_feature
+        if state is None or env is None:
+            raise ValueError(
+                f"object_frame places the agent ('{OBS_STATE}') in the frame of the object's keypoints "
+                f"('{OBS_ENV_STATE}'), and the inputs are {sorted(self.input_features or {})}: train with both "
+                "(scripts/convert_pusht.py writes both), or without object_frame"
+            )
+        if len(state.shape) != 1 or state.shape[0] < 2:
+            raise ValueError(
+                f"object_frame reads the agent's (x, y) from the first two coordinates of '{OBS_STATE}', "
+                f"which has shape {tuple(state.shape)}: train without object_frame"
+            )
+        points = env.shape[0] // 2 if len(env.shape) == 1 and env.shape[0] % 2 == 0 else 0
+        if not points or max(self.object_frame) >= points:
+            raise ValueError(
+                f"object_frame {list(self.object_frame)} names keypoints of '{OBS_ENV_STATE}' "
+                f"[x0, y0, x1, y1, ...], which has shape {tuple(env.shape)} ({points} points): give indices "
+                f"below {points}"
+            )
 
     @property
     def observation_delta_indices(self) -> list[int]:

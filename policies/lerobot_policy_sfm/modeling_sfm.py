@@ -3,7 +3,8 @@
 Batches arrive normalized (the processor pipeline does it). An action chunk ``(B, chunk_size, A)``
 becomes a trajectory ``(B, A, chunk_size)`` in the model's frame (minus the current state when
 ``config.relative_actions``); the context is the flattened state / environment state / image features
-of the last ``n_obs_steps`` observations. The math lives in ``lerobot_sfm``.
+of the last ``n_obs_steps`` observations (with ``config.object_frame``, also the agent's position in the
+frame of the environment state's keypoints). The math lives in ``lerobot_sfm``.
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ from lerobot_sfm import hub
 from lerobot_sfm.augment import in_normalized_units, mirror_rows, reflection_affine
 from lerobot_sfm.library import PrimitiveLibrary, atomic_write, load_library, upload_folder
 from lerobot_sfm.model import SFMModel, SFMModelConfig, check_finite, medoid, nearest
+from lerobot_sfm.object_frame import in_object_frame
 from lerobot_sfm.placement import Event
 from lerobot_sfm.train import ema_decay_at, ema_update
 from lerobot_sfm.vision import ImageEncoder
@@ -51,9 +53,11 @@ def _buffer_name(key: str) -> str:
     return key.replace(".", "_")
 
 
-def _raw_units(dataset_stats: dict, key: str, mode: NormalizationMode, dim: int) -> tuple[Tensor, Tensor]:
+def _raw_units(
+    dataset_stats: dict, key: str, mode: NormalizationMode, dim: int, option: str
+) -> tuple[Tensor, Tensor]:
     """``(scale, shift)``, ``(dim,)`` each, with raw ``= scale * normalized + shift`` as LeRobot's
-    normalizer maps ``key`` in ``mode``."""
+    normalizer maps ``key`` in ``mode`` (``option`` names the setting that needs raw units)."""
 
     def stat(name: str) -> Tensor:
         return torch.as_tensor(dataset_stats[key][name], dtype=torch.float32).flatten()
@@ -66,8 +70,8 @@ def _raw_units(dataset_stats: dict, key: str, mode: NormalizationMode, dim: int)
     if mode is NormalizationMode.IDENTITY:
         return torch.ones(dim), torch.zeros(dim)
     raise ValueError(
-        f"mirror_line supports MIN_MAX, MEAN_STD and IDENTITY normalization, but '{key}' uses {mode}: "
-        "set normalization_mapping for it to one of those, or train without mirror_line"
+        f"{option} supports MIN_MAX, MEAN_STD and IDENTITY normalization, but '{key}' uses {mode}: "
+        f"set normalization_mapping for it to one of those, or train without {option}"
     )
 
 
@@ -100,6 +104,7 @@ class SFMPolicy(PreTrainedPolicy):
         )
         per_step = sum(config.input_features[k].shape[0] for k in self.state_keys)
         per_step += len(self.image_keys) * config.image_feature_dim
+        per_step += 2 if config.object_frame is not None else 0  # the agent in the object's frame
         action_dim = config.action_feature.shape[0]
         self.model = SFMModel(
             SFMModelConfig(
@@ -143,6 +148,8 @@ class SFMPolicy(PreTrainedPolicy):
         self.register_buffer("frame_scale", torch.tensor(1.0))
         self._register_load_state_dict_pre_hook(_default_frame_scale)
         self.mirror_keys = self._register_mirror(dataset_stats) if config.mirror_line is not None else []
+        if config.object_frame is not None:
+            self._register_raw_units(dataset_stats, (OBS_STATE, OBS_ENV_STATE), "object_frame")
         if config.init_library is not None and not _LOADING_PRETRAINED.get():
             self._init_from_library(config.init_library)
         self._last_placement: Tensor | None = None
@@ -238,13 +245,52 @@ class SFMPolicy(PreTrainedPolicy):
                 mode = NormalizationMode(
                     self.config.normalization_mapping.get(feature.type.value, "IDENTITY")
                 )
-                units = _raw_units(dataset_stats, key, mode, feature.shape[0])
+                units = _raw_units(dataset_stats, key, mode, feature.shape[0], "mirror_line")
                 matrix, offset = in_normalized_units(matrix, offset, *units)
             self.register_buffer(f"mirror_matrix_{_buffer_name(key)}", matrix)
             self.register_buffer(f"mirror_offset_{_buffer_name(key)}", offset)
         # False until the maps are in normalized units: built from the dataset's stats or loaded
         self.register_buffer("mirror_ready", torch.tensor(dataset_stats is not None))
         return keys
+
+    def _register_raw_units(self, dataset_stats: dict | None, keys: tuple[str, ...], option: str) -> None:
+        """``raw_scale_<key>`` / ``raw_shift_<key>`` buffers (raw ``= scale * normalized + shift``) for
+        ``option``, which computes in raw units: saved with the weights, so a loaded policy has them."""
+        for key in keys:
+            dim = self.config.input_features[key].shape[0]
+            mode = NormalizationMode(
+                self.config.normalization_mapping.get(self.config.input_features[key].type.value, "IDENTITY")
+            )
+            scale, shift = (
+                (torch.ones(dim), torch.zeros(dim))
+                if dataset_stats is None
+                else _raw_units(dataset_stats, key, mode, dim, option)
+            )
+            self.register_buffer(f"raw_scale_{_buffer_name(key)}", scale)
+            self.register_buffer(f"raw_shift_{_buffer_name(key)}", shift)
+        # False until the units come from the dataset's stats (at construction) or a checkpoint
+        self.register_buffer("raw_units_ready", torch.tensor(dataset_stats is not None))
+
+    def _raw(self, batch: dict[str, Tensor], key: str) -> Tensor:
+        """``(B, n_obs_steps, D)``: feature ``key`` of the batch back in raw units."""
+        if not bool(self.raw_units_ready):
+            raise ValueError(
+                "object_frame computes in the dataset's raw units, and this policy was built without its "
+                "stats: train through lerobot-train (which passes them), or build the policy with "
+                "SFMPolicy(config, dataset_stats=LeRobotDataset(...).meta.stats)"
+            )
+        name = _buffer_name(key)
+        return self._steps(batch, key, 1) * getattr(self, f"raw_scale_{name}") + getattr(
+            self, f"raw_shift_{name}"
+        )
+
+    def _agent_in_object_frame(self, batch: dict[str, Tensor]) -> Tensor:
+        """``(B, n_obs_steps, 2)``: the agent's position in the frame of the environment state's
+        keypoints (``config.object_frame``), divided by the agent's own normalization scale."""
+        agent = self._raw(batch, OBS_STATE)[..., :2]
+        keypoints = self._raw(batch, OBS_ENV_STATE).unflatten(-1, (-1, 2))
+        scale = getattr(self, f"raw_scale_{_buffer_name(OBS_STATE)}")[:2].mean()
+        return in_object_frame(agent, keypoints, self.config.object_frame) / scale
 
     def _mirror(self, batch: dict[str, Tensor], actions: Tensor) -> tuple[dict[str, Tensor], Tensor]:
         """A copy of the batch with each sample mirrored with probability ``config.mirror_prob``."""
@@ -388,9 +434,12 @@ class SFMPolicy(PreTrainedPolicy):
         return value
 
     def _context(self, batch: dict[str, Tensor], noise_std: float = 0.0) -> Tensor:
-        """``(B, cond_dim)``: the last ``n_obs_steps`` observations, flattened; ``noise_std`` adds
-        Gaussian noise of that std to the state features (``observation_noise`` in training)."""
+        """``(B, cond_dim)``: the last ``n_obs_steps`` observations, flattened (and the agent in the
+        object's frame, ``object_frame``); ``noise_std`` adds Gaussian noise of that std to those point
+        features (``observation_noise`` in training)."""
         parts = [self._steps(batch, k, 1).flatten(1) for k in self.state_keys]
+        if self.config.object_frame is not None:
+            parts.append(self._agent_in_object_frame(batch).flatten(1))
         if noise_std:
             parts = [p + noise_std * torch.randn_like(p) for p in parts]
         for key in self.image_keys:
