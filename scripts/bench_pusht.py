@@ -5,8 +5,8 @@
     python scripts/bench_pusht.py --out /tmp/b1smoke --smoke    # a minute: 2 steps, 1 short episode, tiny models
 
 For each policy: ``lerobot-train`` with the B1 flags (``--steps=3000 --batch_size=64 --seed=1000
---num_workers=0 --policy.device=cpu``; diffusion and act with the B1 overrides, sfm with the policy
-section of ``configs/pusht_sfm.json``), timed on the wall clock (process start included); then
+--num_workers=0 --policy.device=cpu``, ``--train-seed`` for another seed; diffusion and act with the
+B1 overrides, sfm with the policy section of ``configs/pusht_sfm.json``), timed on the wall clock (process start included); then
 ``lerobot-eval --env.type=pusht --env.obs_type=environment_state_agent_pos --eval.n_episodes=50
 --eval.batch_size=10 --eval.use_async_envs=false --seed=7``; then, in this process with
 ``torch.set_num_threads(1)``, each trained policy is loaded with its processors and timed on the same
@@ -35,7 +35,8 @@ BIN = Path(sys.executable).parent
 POLICIES = ("sfm", "diffusion", "act")
 SFM_CONFIG = REPO / "configs" / "pusht_sfm.json"
 
-TRAIN_FLAGS = ["--batch_size=64", "--seed=1000", "--num_workers=0", "--policy.device=cpu"]
+TRAIN_FLAGS = ["--batch_size=64", "--num_workers=0", "--policy.device=cpu"]
+TRAIN_SEED = 1000  # B1's; --train-seed trains another to measure the spread across trainings
 POLICY_FLAGS = {
     "diffusion": [
         "--policy.down_dims=[128,256,512]",
@@ -242,6 +243,7 @@ def train(policy: str, args, out: Path) -> tuple[Path, dict]:
             f"--dataset.root={args.dataset_root}",
             f"--steps={args.steps}",
             *TRAIN_FLAGS,
+            f"--seed={args.train_seed}",
             *flags,
             f"--save_freq={min(args.save_freq, args.steps)}",
             f"--log_freq={max(1, min(200, args.steps))}",
@@ -422,6 +424,12 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument(
         "--episode-length", type=int, default=None, help="env steps per episode (default: gym-pusht's 300)"
     )
+    parser.add_argument(
+        "--train-seed",
+        type=int,
+        default=TRAIN_SEED,
+        help=f"lerobot-train's --seed (B1: {TRAIN_SEED}; another seed retrains to show the spread across trainings)",
+    )
     parser.add_argument("--policies", nargs="+", choices=POLICIES, default=list(POLICIES))
     parser.add_argument(
         "--latency-calls", type=int, default=None, help="calls timed per latency figure (default 100)"
@@ -492,7 +500,7 @@ def main(argv: list[str] | None = None) -> dict:
         "eval_episodes": args.episodes,
         "episode_length": args.episode_length,
         "dataset_root": str(args.dataset_root),
-        "train_flags": TRAIN_FLAGS,
+        "train_flags": [*TRAIN_FLAGS, f"--seed={args.train_seed}"],
         "policy_flags": {
             p: (sfm_flags(args.sfm_config) if p == "sfm" else POLICY_FLAGS[p]) for p in args.policies
         },

@@ -24,6 +24,7 @@ def test_bench_smoke_writes_table_and_json(tmp_path_factory, tmp_path):
 
     result = json.loads((out / "results.json").read_text())
     assert result["protocol"]["smoke"] and result["protocol"]["steps"] == 2
+    assert "--seed=1000" in result["protocol"]["train_flags"], "B1's seed by default"
     assert "--policy.energy_tau=0.1" in result["protocol"]["policy_flags"]["sfm"], (
         "sfm flags from configs/pusht_sfm.json"
     )
@@ -88,9 +89,10 @@ def test_bench_resumes_a_killed_training_from_its_last_checkpoint(tmp_path_facto
     out = tmp_path / "b1"
     cmd = [sys.executable, str(REPO / "scripts" / "bench_pusht.py"), "--smoke", "--out", str(out)]
     cmd += ["--dataset-root", str(dataset), "--repo-id", REPO_ID, "--policies", "sfm"]
-    cmd += ["--steps", "4", "--save-freq", "2", "--threads", "1"]
+    cmd += ["--steps", "4", "--save-freq", "2", "--threads", "1", "--train-seed", "5"]
     first = subprocess.run(cmd, env=hf_env(tmp_path), capture_output=True, text=True, timeout=300, cwd=REPO)
     assert first.returncode == 0, first.stdout[-2000:] + first.stderr[-4000:]
+    assert "--seed=5" in json.loads((out / "results.json").read_text())["protocol"]["train_flags"]
 
     # leave what a kill just after the step-2 checkpoint leaves: 'last' at 2, no record, the segment open
     policy_dir = out / "sfm"
@@ -111,6 +113,8 @@ def test_bench_resumes_a_killed_training_from_its_last_checkpoint(tmp_path_facto
     assert "[sfm] resuming at step 2 of 4" in resumed.stdout
     state = json.loads((checkpoints / "last" / "training_state" / "training_step.json").read_text())
     assert state["step"] == 4
+    train_config = json.loads((checkpoints / "last" / "pretrained_model" / "train_config.json").read_text())
+    assert train_config["seed"] == 5, "--train-seed reaches lerobot-train, and the resumed run keeps it"
     segments = json.loads(segments_path.read_text())
     assert [seg["start_step"] for seg in segments] == [0, 2] and segments[0]["interrupted"]
     assert segments[0]["seconds"] >= 0 and segments[1]["seconds"] > 0
