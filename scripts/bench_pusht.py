@@ -7,8 +7,9 @@
 For each policy: ``lerobot-train`` with the B1 flags (``--steps=3000 --batch_size=64 --seed=1000
 --num_workers=0 --policy.device=cpu``, ``--train-seed`` for another seed; diffusion and act with
 the B1 overrides, sfm with the policy section of ``configs/pusht_sfm.json``), timed on the wall
-clock (process start included); then ``lerobot-eval --env.type=pusht --env.obs_type=environment_state_agent_pos --eval.n_episodes=50
---eval.batch_size=10 --eval.use_async_envs=false --seed=7``; then, in this process with
+clock (process start included); then ``lerobot-eval --env.type=pusht
+--env.obs_type=environment_state_agent_pos --eval.n_episodes=50 --eval.batch_size=10
+--eval.use_async_envs=false --seed=7``; then, in this process with
 ``torch.set_num_threads(1)``, each trained policy is loaded with its processors and timed on the same
 preprocessed dataset observations (batch 1): ``predict_action_chunk`` per call, and ``select_action``
 amortised over ``--latency-calls`` consecutive calls (chunk predictions included, processors excluded).
