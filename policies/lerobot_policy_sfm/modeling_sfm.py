@@ -271,26 +271,25 @@ class SFMPolicy(PreTrainedPolicy):
         # False until the units come from the dataset's stats (at construction) or a checkpoint
         self.register_buffer("raw_units_ready", torch.tensor(dataset_stats is not None))
 
-    def _raw(self, batch: dict[str, Tensor], key: str) -> Tensor:
-        """``(B, n_obs_steps, D)``: feature ``key`` of the batch back in raw units."""
+    def _agent_in_object_frame(self, steps: dict[str, Tensor]) -> Tensor:
+        """``(B, n_obs_steps, 2)``: the agent's position in the frame of the environment state's
+        keypoints (``config.object_frame``), divided by the agent's own normalization scale, from the
+        normalized ``(B, n_obs_steps, D)`` state features ``steps``."""
         if not bool(self.raw_units_ready):
             raise ValueError(
                 "object_frame computes in the dataset's raw units, and this policy was built without its "
                 "stats: train through lerobot-train (which passes them), or build the policy with "
                 "SFMPolicy(config, dataset_stats=LeRobotDataset(...).meta.stats)"
             )
-        name = _buffer_name(key)
-        return self._steps(batch, key, 1) * getattr(self, f"raw_scale_{name}") + getattr(
-            self, f"raw_shift_{name}"
-        )
 
-    def _agent_in_object_frame(self, batch: dict[str, Tensor]) -> Tensor:
-        """``(B, n_obs_steps, 2)``: the agent's position in the frame of the environment state's
-        keypoints (``config.object_frame``), divided by the agent's own normalization scale."""
-        agent = self._raw(batch, OBS_STATE)[..., :2]
-        keypoints = self._raw(batch, OBS_ENV_STATE).unflatten(-1, (-1, 2))
-        scale = getattr(self, f"raw_scale_{_buffer_name(OBS_STATE)}")[:2].mean()
-        return in_object_frame(agent, keypoints, self.config.object_frame) / scale
+        def raw(key: str) -> Tensor:
+            name = _buffer_name(key)
+            return steps[key] * getattr(self, f"raw_scale_{name}") + getattr(self, f"raw_shift_{name}")
+
+        agent = raw(OBS_STATE)[..., :2]
+        keypoints = raw(OBS_ENV_STATE).unflatten(-1, (-1, 2))
+        agent_scale = getattr(self, f"raw_scale_{_buffer_name(OBS_STATE)}")[:2].mean()
+        return in_object_frame(agent, keypoints, self.config.object_frame) / agent_scale
 
     def _mirror(self, batch: dict[str, Tensor], actions: Tensor) -> tuple[dict[str, Tensor], Tensor]:
         """A copy of the batch with each sample mirrored with probability ``config.mirror_prob``."""
@@ -437,9 +436,10 @@ class SFMPolicy(PreTrainedPolicy):
         """``(B, cond_dim)``: the last ``n_obs_steps`` observations, flattened (and the agent in the
         object's frame, ``object_frame``); ``noise_std`` adds Gaussian noise of that std to those point
         features (``observation_noise`` in training)."""
-        parts = [self._steps(batch, k, 1).flatten(1) for k in self.state_keys]
+        steps = {k: self._steps(batch, k, 1) for k in self.state_keys}
+        parts = [value.flatten(1) for value in steps.values()]
         if self.config.object_frame is not None:
-            parts.append(self._agent_in_object_frame(batch).flatten(1))
+            parts.append(self._agent_in_object_frame(steps).flatten(1))
         if noise_std:
             parts = [p + noise_std * torch.randn_like(p) for p in parts]
         for key in self.image_keys:
