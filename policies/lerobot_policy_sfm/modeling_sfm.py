@@ -242,10 +242,7 @@ class SFMPolicy(PreTrainedPolicy):
             order = self.config.mirror_keypoint_order if key == OBS_ENV_STATE else None
             matrix, offset = reflection_affine(self.config.mirror_line, feature.shape[0] // 2, order)
             if dataset_stats is not None:
-                mode = NormalizationMode(
-                    self.config.normalization_mapping.get(feature.type.value, "IDENTITY")
-                )
-                units = _raw_units(dataset_stats, key, mode, feature.shape[0], "mirror_line")
+                units = _raw_units(dataset_stats, key, self._mode(feature), feature.shape[0], "mirror_line")
                 matrix, offset = in_normalized_units(matrix, offset, *units)
             self.register_buffer(f"mirror_matrix_{_buffer_name(key)}", matrix)
             self.register_buffer(f"mirror_offset_{_buffer_name(key)}", offset)
@@ -253,18 +250,20 @@ class SFMPolicy(PreTrainedPolicy):
         self.register_buffer("mirror_ready", torch.tensor(dataset_stats is not None))
         return keys
 
+    def _mode(self, feature) -> NormalizationMode:
+        """How LeRobot's normalizer maps ``feature`` under this config (IDENTITY when unmapped)."""
+        return NormalizationMode(self.config.normalization_mapping.get(feature.type.value, "IDENTITY"))
+
     def _register_raw_units(self, dataset_stats: dict | None, keys: tuple[str, ...], option: str) -> None:
         """``raw_scale_<key>`` / ``raw_shift_<key>`` buffers (raw ``= scale * normalized + shift``) for
         ``option``, which computes in raw units: saved with the weights, so a loaded policy has them."""
         for key in keys:
-            dim = self.config.input_features[key].shape[0]
-            mode = NormalizationMode(
-                self.config.normalization_mapping.get(self.config.input_features[key].type.value, "IDENTITY")
-            )
+            feature = self.config.input_features[key]
+            dim = feature.shape[0]
             scale, shift = (
                 (torch.ones(dim), torch.zeros(dim))
                 if dataset_stats is None
-                else _raw_units(dataset_stats, key, mode, dim, option)
+                else _raw_units(dataset_stats, key, self._mode(feature), dim, option)
             )
             self.register_buffer(f"raw_scale_{_buffer_name(key)}", scale)
             self.register_buffer(f"raw_shift_{_buffer_name(key)}", shift)
