@@ -21,7 +21,7 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import Tensor, nn
 
-from .flow import ConditionedTransformer, interpolate, mean_over_draws, repeat_draws, sinusoidal
+from .flow import ConditionedTransformer, interpolate, mean_over_draws, repeat_draws, shift_time, sinusoidal
 from .model import check_batch, check_flow_draws, context_encoder, sample_flow
 
 
@@ -40,6 +40,9 @@ class DenseFlowConfig:
         guidance: classifier-free guidance scale at sampling (1: no guidance).
         sample_steps: ODE steps at sampling.
         sampler: ``"euler"`` or ``"heun"``.
+        time_shift: where along the path training draws its times and the sampler takes its steps
+            (:func:`lerobot_sfm.flow.shift_time`): above 1 nearer the noise, below 1 nearer the data,
+            1 uniform (the default).
         flow_draws: noise draws per trajectory, averaged (as :class:`SFMModelConfig`'s).
     """
 
@@ -55,6 +58,7 @@ class DenseFlowConfig:
     guidance: float = 1.0
     sample_steps: int = 10
     sampler: str = "euler"
+    time_shift: float = 1.0
     flow_draws: int = 1
 
     def __post_init__(self) -> None:
@@ -68,6 +72,8 @@ class DenseFlowConfig:
             raise ValueError(f"length must be >= 1, got {self.length}")
         if self.sampler not in ("euler", "heun"):
             raise ValueError(f"sampler must be 'euler' or 'heun', got {self.sampler!r}")
+        if not self.time_shift > 0:
+            raise ValueError(f"time_shift must be > 0 (1: uniform times), got {self.time_shift}")
         if self.dim % self.heads:
             raise ValueError(f"dim ({self.dim}) must be divisible by heads ({self.heads})")
         if self.sample_steps < 1:
@@ -176,7 +182,7 @@ class DenseFlowModel(nn.Module):
         mask = valid[:, None].to(x.dtype)
         count = valid.sum(-1).clamp(min=1) * c.channels
         z0 = c.sigma * torch.randn_like(x)
-        t = torch.rand(b * draws, device=x.device)
+        t = shift_time(torch.rand(b * draws, device=x.device), c.time_shift)
         z_t, v_target = interpolate(z0, x, t)
         drop = torch.rand(b * draws, device=x.device) < c.p_uncond if h is not None else None
         v = self.velocity_field(z_t, t, h, drop, timeline_length(valid))

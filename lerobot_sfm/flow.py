@@ -44,6 +44,24 @@ def mean_over_draws(values: Tensor, draws: int) -> Tensor:
     return values.view(-1, draws).mean(1)
 
 
+def shift_time(t: Tensor, shift: float) -> Tensor:
+    """Times ``t`` in ``[0, 1]`` moved towards the noise (``shift > 1``) or the data (``shift < 1``):
+    ``t / (t + shift (1 - t))``, Stable Diffusion 3's timestep shift (Esser et al. 2024) in this file's
+    convention (noise at ``t = 0``). Applied to training's uniform draws of ``t`` and to the sampler's
+    grid alike, so both spend their effort at the same part of the path. ``shift = 1`` returns ``t``
+    itself (a run without the option trains and samples bit for bit as before it existed)."""
+    if shift <= 0:
+        raise ValueError(f"time_shift must be > 0 (1: uniform times), got {shift}")
+    return t if shift == 1 else t / (t + shift * (1 - t))
+
+
+def time_grid(steps: int, shift: float = 1.0) -> list[float]:
+    """The ``steps + 1`` times ``0 = t_0 < ... < t_steps = 1`` the sampler visits: uniform, then
+    :func:`shift_time`."""
+    uniform = torch.arange(steps + 1, dtype=torch.float64) * (1.0 / steps)
+    return shift_time(uniform, shift).tolist()
+
+
 def endpoint(z_t: Tensor, t: Tensor, velocity: Tensor) -> Tensor:
     """Predicted clean endpoint ``R_flow = Z_t + (1 - t) v``."""
     return z_t + (1 - t.view(-1, *([1] * (z_t.dim() - 1)))) * velocity
@@ -254,8 +272,10 @@ def integrate(
     steps: int,
     method: str = "euler",
     project: Callable[[Tensor, float], Tensor] | None = None,
+    shift: float = 1.0,
 ) -> Tensor:
-    """Solve ``dZ/dt = v(Z, t)`` from ``t = 0`` to ``1`` with ``steps`` uniform steps.
+    """Solve ``dZ/dt = v(Z, t)`` from ``t = 0`` to ``1`` in ``steps`` steps on :func:`time_grid`
+    (uniform unless ``shift`` moves it, as training's times were moved).
 
     ``euler`` costs one network call a step; ``heun`` (second order, trapezoidal) two.
     One Euler step is exactly the endpoint prediction ``R_flow`` at ``t = 0``.
@@ -266,13 +286,13 @@ def integrate(
         raise ValueError(f"steps must be >= 1, got {steps}")
     if method not in ("euler", "heun"):
         raise ValueError(f"unknown sampler {method!r}: use 'euler' or 'heun'")
-    z, dt = z0, 1.0 / steps
-    for i in range(steps):
-        t = torch.full((z.shape[0],), i * dt, device=z.device, dtype=z.dtype)
+    z, times = z0, time_grid(steps, shift)
+    for now, next_time in zip(times[:-1], times[1:], strict=True):
+        t, dt = torch.full((z.shape[0],), now, device=z.device, dtype=z.dtype), next_time - now
         v = velocity(z, t)
         if method == "heun":
             v = 0.5 * (v + velocity(z + dt * v, t + dt))
         z = z + dt * v
         if project is not None:
-            z = project(z, (i + 1) * dt)
+            z = project(z, next_time)
     return z

@@ -22,7 +22,16 @@ import torch
 from torch import Tensor, nn
 
 from .energy import EnergyWeights, legality_energy, reconstruction, step_weights
-from .flow import VelocityNet, endpoint, guided, integrate, interpolate, mean_over_draws, repeat_draws
+from .flow import (
+    VelocityNet,
+    endpoint,
+    guided,
+    integrate,
+    interpolate,
+    mean_over_draws,
+    repeat_draws,
+    shift_time,
+)
 from .placement import (
     Event,
     PlacementEncoder,
@@ -89,6 +98,9 @@ class SFMModelConfig:
         guidance: classifier-free guidance scale at sampling (1: no guidance).
         sample_steps: ODE steps at sampling.
         sampler: ``"euler"`` or ``"heun"``.
+        time_shift: where along the path training draws its times and the sampler takes its steps
+            (:func:`lerobot_sfm.flow.shift_time`): above 1 nearer the noise, below 1 nearer the data,
+            1 uniform (the default).
         flow_draws: noise draws ``(Z_0, t)`` per trajectory in the flow's terms (``flow`` and
             ``Psi(R_flow)``), averaged per trajectory (MAR's ``diffusion_batch_mul``, Li et al. 2024):
             more draws lower the variance of the flow's gradient at the same batch of data, for
@@ -154,6 +166,7 @@ class SFMModelConfig:
     guidance: float = 1.0
     sample_steps: int = 10
     sampler: str = "euler"
+    time_shift: float = 1.0
     flow_draws: int = 1
     detach_target: bool = False
     null_weight: float = 0.25
@@ -189,6 +202,8 @@ class SFMModelConfig:
             raise ValueError("placement='table' needs num_trajectories (the table's row count)")
         if self.sampler not in ("euler", "heun"):
             raise ValueError(f"sampler must be 'euler' or 'heun', got {self.sampler!r}")
+        if not self.time_shift > 0:
+            raise ValueError(f"time_shift must be > 0 (1: uniform times), got {self.time_shift}")
         if self.flow_output not in FLOW_OUTPUTS:
             raise ValueError(f"flow_output must be one of {FLOW_OUTPUTS}, got {self.flow_output!r}")
         if self.flow_output != "velocity" and self.sampler == "heun":
@@ -404,7 +419,7 @@ def sample_flow(
             remaining = (1 - t).view(-1, 1, 1)  # t < 1 at every Euler step
             return (snap(z + remaining * flow(z, t), inside) - z) / remaining
 
-    return integrate(fn, noise, steps or c.sample_steps, method, project), inside
+    return integrate(fn, noise, steps or c.sample_steps, method, project, c.time_shift), inside
 
 
 def medoid(samples: Tensor) -> Tensor:
@@ -660,7 +675,7 @@ class SFMModel(nn.Module):
             draws, r_dec.detach() if c.detach_target else r_dec, x, valid, onsets, h
         )
         z0 = c.sigma * torch.randn_like(target)
-        t = torch.rand(b * draws, device=x.device)
+        t = shift_time(torch.rand(b * draws, device=x.device), c.time_shift)
         z_t, v_target = interpolate(z0, target, t)
         drop = torch.rand(b * draws, device=x.device) < c.p_uncond if h is not None else None
         valid_len = onsets_draws.sum((1, 2))

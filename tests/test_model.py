@@ -5,7 +5,7 @@ import torch
 from torch import nn
 
 from lerobot_sfm.dense import DenseFlowConfig, DenseFlowModel
-from lerobot_sfm.flow import mean_over_draws, repeat_draws
+from lerobot_sfm.flow import integrate, mean_over_draws, repeat_draws, shift_time, time_grid
 from lerobot_sfm.model import SFMModel, SFMModelConfig, medoid, sample_flow
 from lerobot_sfm.placement import best_chain, continuity_costs, event_ends, tile
 
@@ -345,6 +345,60 @@ def test_flow_draws_average_each_trajectorys_flow_terms_over_independent_noise_d
     # ... around the same expectation (within 4 standard errors of the one-draw mean)
     gap = (flows[8].mean() - flows[1].mean()).abs()
     assert gap < 4 * (flows[1].var(0).mean() / flows[1].numel()).sqrt(), gap
+
+
+def test_time_grid_is_uniform_unshifted_and_moves_towards_the_shifted_end():
+    assert time_grid(4) == [0.0, 0.25, 0.5, 0.75, 1.0]
+    u = torch.tensor(time_grid(8))
+    assert shift_time(u, 1.0) is u, "no shift hands the times back untouched"
+    for shift in (3.0, 1 / 3):
+        grid = torch.tensor(time_grid(8, shift))
+        assert grid[0] == 0 and grid[-1] == 1 and (grid.diff() > 0).all()
+        inner = grid[1:-1] < u[1:-1] if shift > 1 else grid[1:-1] > u[1:-1]
+        assert inner.all(), "a shift above 1 dwells near the noise (t = 0), below 1 near the data"
+    # shift s and 1 / s are each other's mirror image about t = 1/2
+    assert torch.allclose(shift_time(u, 3.0), 1 - shift_time(1 - u, 1 / 3), atol=1e-12)
+    # a constant field lands on z0 + v whatever the grid, in as many calls as steps
+    calls = []
+    z = integrate(
+        lambda z, t: calls.append(t[0].item()) or torch.ones_like(z), torch.zeros(2, 3), 5, shift=3.0
+    )
+    assert torch.allclose(z, torch.ones(2, 3)) and calls == pytest.approx(time_grid(5, 3.0)[:-1])
+    with pytest.raises(ValueError, match="time_shift must be > 0"):
+        shift_time(u, 0.0)
+
+
+@pytest.mark.parametrize(
+    "make",
+    [
+        lambda s: small_model(placement="tiling", time_shift=s),
+        lambda s: DenseFlowModel(DenseFlowConfig(2, 16, cond_dim=4, dim=32, depth=1, heads=2, time_shift=s)),
+    ],
+    ids=["sfm-tiling", "dense"],
+)
+def test_time_shift_moves_training_times_and_the_sampler_grid_alike(make):
+    x, cond = batch(b=256)
+    seen = {}
+    for shift in (1.0, 4.0):
+        torch.manual_seed(0)
+        model = make(shift)
+        times = []
+        model.velocity.register_forward_pre_hook(
+            lambda _, args, times=times: times.append(args[1].detach().clone())
+        )
+        model.loss(x, cond=cond)
+        train = times.pop()
+        model.eval().generate(cond[:2], 1)
+        seen[shift] = train, torch.stack([t[0] for t in times])
+    (uniform, grid_1), (shifted, grid_4) = seen[1.0], seen[4.0]
+    # the same uniform draws, each moved by the shift: most of them now nearer the noise
+    assert torch.allclose(shifted, shift_time(uniform, 4.0))
+    assert shifted.median() < 0.3 < uniform.median()
+    assert torch.allclose(grid_1, torch.tensor(time_grid(10)[:-1]))
+    assert torch.allclose(grid_4, torch.tensor(time_grid(10, 4.0)[:-1]))
+    for config in (SFMModelConfig, DenseFlowConfig):
+        with pytest.raises(ValueError, match="time_shift must be > 0"):
+            config(channels=2, length=16, time_shift=-1.0)
 
 
 def test_sampling_bad_inputs_raise_value_errors():

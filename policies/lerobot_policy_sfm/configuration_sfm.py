@@ -81,6 +81,10 @@ class SFMConfig(PreTrainedConfig):
         guidance: guidance scale at sampling, 1 = none. Default 1.0.
         sample_steps: ODE steps at sampling. Default 10.
         sampler: ``"euler"`` or ``"heun"``. Default ``"euler"``.
+        time_shift: where along the flow's path training draws its times and the sampler steps
+            (``SFMModelConfig.time_shift``, Stable Diffusion 3's shift ``t / (t + s (1 - t))``): above 1
+            nearer the noise, where the chunk's dependence on the observation is learned, below 1
+            nearer the data. Default 1.0 (uniform).
         flow_draws: noise draws per training chunk in the flow's loss terms, averaged
             (``SFMModelConfig.flow_draws``): a lower-variance flow gradient from the same batch, for
             that many passes of the flow network. Default 1.
@@ -210,6 +214,7 @@ class SFMConfig(PreTrainedConfig):
     guidance: float = 1.0
     sample_steps: int = 10
     sampler: str = "euler"
+    time_shift: float = 1.0
     flow_draws: int = 1
     sample_temperature: float = 1.0
     hold_noise: bool = False

@@ -124,6 +124,7 @@ class SFMPolicy(PreTrainedPolicy):
                 guidance=config.guidance,
                 sample_steps=config.sample_steps,
                 sampler=config.sampler,
+                time_shift=config.time_shift,
                 flow_draws=config.flow_draws,
                 time_tokens=config.time_tokens,
                 context_token=config.context_token,
