@@ -21,7 +21,15 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import Tensor, nn
 
-from .flow import ConditionedTransformer, interpolate, mean_over_draws, repeat_draws, shift_time, sinusoidal
+from .flow import (
+    ConditionedTransformer,
+    check_time_shift,
+    interpolate,
+    mean_over_draws,
+    repeat_draws,
+    shift_time,
+    sinusoidal,
+)
 from .model import check_batch, check_flow_draws, context_encoder, sample_flow
 
 
@@ -72,8 +80,7 @@ class DenseFlowConfig:
             raise ValueError(f"length must be >= 1, got {self.length}")
         if self.sampler not in ("euler", "heun"):
             raise ValueError(f"sampler must be 'euler' or 'heun', got {self.sampler!r}")
-        if not self.time_shift > 0:
-            raise ValueError(f"time_shift must be > 0 (1: uniform times), got {self.time_shift}")
+        check_time_shift(self.time_shift)
         if self.dim % self.heads:
             raise ValueError(f"dim ({self.dim}) must be divisible by heads ({self.heads})")
         if self.sample_steps < 1:

@@ -44,14 +44,19 @@ def mean_over_draws(values: Tensor, draws: int) -> Tensor:
     return values.view(-1, draws).mean(1)
 
 
+def check_time_shift(shift: float) -> None:
+    """Raise ``ValueError`` unless ``time_shift`` is a positive number."""
+    if not shift > 0:
+        raise ValueError(f"time_shift must be > 0 (1: uniform times), got {shift}")
+
+
 def shift_time(t: Tensor, shift: float) -> Tensor:
     """Times ``t`` in ``[0, 1]`` moved towards the noise (``shift > 1``) or the data (``shift < 1``):
     ``t / (t + shift (1 - t))``, Stable Diffusion 3's timestep shift (Esser et al. 2024) in this file's
     convention (noise at ``t = 0``). Applied to training's uniform draws of ``t`` and to the sampler's
     grid alike, so both spend their effort at the same part of the path. ``shift = 1`` returns ``t``
     itself (a run without the option trains and samples bit for bit as before it existed)."""
-    if shift <= 0:
-        raise ValueError(f"time_shift must be > 0 (1: uniform times), got {shift}")
+    check_time_shift(shift)
     return t if shift == 1 else t / (t + shift * (1 - t))
 
 

@@ -24,6 +24,7 @@ from torch import Tensor, nn
 from .energy import EnergyWeights, legality_energy, reconstruction, step_weights
 from .flow import (
     VelocityNet,
+    check_time_shift,
     endpoint,
     guided,
     integrate,
@@ -202,8 +203,7 @@ class SFMModelConfig:
             raise ValueError("placement='table' needs num_trajectories (the table's row count)")
         if self.sampler not in ("euler", "heun"):
             raise ValueError(f"sampler must be 'euler' or 'heun', got {self.sampler!r}")
-        if not self.time_shift > 0:
-            raise ValueError(f"time_shift must be > 0 (1: uniform times), got {self.time_shift}")
+        check_time_shift(self.time_shift)
         if self.flow_output not in FLOW_OUTPUTS:
             raise ValueError(f"flow_output must be one of {FLOW_OUTPUTS}, got {self.flow_output!r}")
         if self.flow_output != "velocity" and self.sampler == "heun":

@@ -94,6 +94,7 @@ def test_model_options_reach_the_model():
         placement="tiling",
         flow_output="posterior",
         onset_draw="categorical",
+        time_shift=3.0,
     )
     for kw in (dict(), changed):
         model = make_policy(**kw).model
@@ -103,6 +104,7 @@ def test_model_options_reach_the_model():
         assert model.config.placement == kw.get("placement", "encoder")
         assert model.config.flow_output == kw.get("flow_output", "velocity")
         assert model.config.onset_draw == kw.get("onset_draw", "bernoulli")
+        assert model.config.time_shift == kw.get("time_shift", 1.0)
         assert (model.placement is None) == (kw.get("placement") == "tiling"), "tiling learns no encoder"
 
 
@@ -206,6 +208,7 @@ def test_ema_averages_the_trained_weights_samples_with_them_and_round_trips(tmp_
         (dict(flow_output="endpoint", sampler="heun"), "sampler='euler' only"),
         (dict(placement="table"), "placement"),
         (dict(flow_draws=0), "flow_draws must be an integer >= 1"),
+        (dict(time_shift=0.0), "time_shift must be > 0"),
         (dict(decode_start=-1.0, placement="tiling"), "decode_continuity and decode_start must be >= 0"),
         (dict(decode_continuity=1.0), "price the tiling's chain"),
         (dict(decode_continuity=-1.0, placement="tiling"), "must be >= 0"),

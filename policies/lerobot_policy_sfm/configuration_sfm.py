@@ -10,6 +10,7 @@ from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
 from lerobot_sfm.augment import reflection_affine
+from lerobot_sfm.flow import check_time_shift
 from lerobot_sfm.model import FLOW_OUTPUTS, ONSET_DRAWS, check_flow_draws
 
 ACTION_FRAMES = ("relative", "displacement", "absolute")
@@ -362,6 +363,7 @@ class SFMConfig(PreTrainedConfig):
                 "velocity is undefined at t = 1, where Heun's last corrector evaluates it"
             )
         check_flow_draws(self.flow_draws)
+        check_time_shift(self.time_shift)
         if self.action_frame not in ACTION_FRAMES:
             raise ValueError(f"action_frame must be one of {ACTION_FRAMES}, got {self.action_frame!r}")
         if not self.vision_backbone.startswith("resnet"):
