@@ -21,9 +21,11 @@ episode's) and writes ``results.json`` and ``results.md`` under ``--out``; logs 
 from __future__ import annotations
 
 import argparse
+import importlib.metadata
 import json
 import math
 import os
+import platform
 import shutil
 import statistics
 import subprocess
@@ -408,6 +410,23 @@ def table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+# the packages that decide a training's and an evaluation's numbers: a fresh install within
+# pyproject.toml's ranges moved B1's config from 0.360 to 0.307 (docs/benchmarks.md), so every run
+# says what it ran on
+RECORDED_PACKAGES = ("torch", "lerobot", "gym-pusht", "pymunk", "gymnasium", "numpy", "datasets", "pyarrow")
+
+
+def package_versions() -> dict[str, str]:
+    """Python's and :data:`RECORDED_PACKAGES`' installed versions ("not installed" where absent)."""
+    versions = {"python": platform.python_version()}
+    for name in RECORDED_PACKAGES:
+        try:
+            versions[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            versions[name] = "not installed"
+    return versions
+
+
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument(
@@ -515,6 +534,7 @@ def main(argv: list[str] | None = None) -> dict:
         },
         "train_time": "wall clock of lerobot-train, process start included",
         "threads": args.threads or "torch default",
+        "packages": package_versions(),
     }
     result = {"protocol": protocol, "results": rows, "table": md}
     (args.out / "results.json").write_text(json.dumps(result, indent=2))

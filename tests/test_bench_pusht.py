@@ -1,6 +1,8 @@
 """scripts/bench_pusht.py --smoke: train, evaluate and time sfm and act end to end, table and JSON."""
 
+import importlib.metadata
 import json
+import platform
 import shutil
 import subprocess
 import sys
@@ -27,6 +29,11 @@ def test_bench_smoke_writes_table_and_json(tmp_path_factory, tmp_path):
     assert "--seed=1000" in result["protocol"]["train_flags"], "B1's seed by default"
     assert "--policy.energy_tau=0.1" in result["protocol"]["policy_flags"]["sfm"], (
         "sfm flags from configs/pusht_sfm.json"
+    )
+    packages = result["protocol"]["packages"]
+    assert (
+        packages["torch"] == importlib.metadata.version("torch")
+        and packages["python"] == platform.python_version()
     )
     rows = {r["policy"]: r for r in result["results"]}
     assert set(rows) == {"sfm", "act"}
