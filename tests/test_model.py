@@ -305,14 +305,14 @@ def test_bad_config_and_context_raise_value_errors():
         model.loss(x, cond=cond.clone().fill_(float("nan")))
 
 
-@pytest.mark.parametrize(
-    "make",
-    [
-        lambda k: small_model(placement="tiling", flow_draws=k),
-        lambda k: DenseFlowModel(DenseFlowConfig(2, 16, cond_dim=4, dim=32, depth=1, heads=2, flow_draws=k)),
-    ],
-    ids=["sfm-tiling", "dense"],
-)
+# the two flows that share the flow's options, each built with the given ones
+FLOW_MODELS = {
+    "sfm-tiling": lambda **kw: small_model(placement="tiling", **kw),
+    "dense": lambda **kw: DenseFlowModel(DenseFlowConfig(2, 16, cond_dim=4, dim=32, depth=1, heads=2, **kw)),
+}
+
+
+@pytest.mark.parametrize("make", FLOW_MODELS.values(), ids=FLOW_MODELS.keys())
 def test_flow_draws_average_each_trajectorys_flow_terms_over_independent_noise_draws(make):
     values = torch.tensor([1.0, 2.0, 5.0])  # the layout: each trajectory's draws sit together, in order
     assert repeat_draws(2, values)[0].tolist() == [1.0, 1.0, 2.0, 2.0, 5.0, 5.0]
@@ -323,7 +323,7 @@ def test_flow_draws_average_each_trajectorys_flow_terms_over_independent_noise_d
     losses, flows = {}, {}
     for k in (1, 8):
         torch.manual_seed(0)
-        model = make(k)
+        model = make(flow_draws=k)
         with torch.no_grad():
             # the velocity network's zero head would make every draw's loss the same |R - Z_0|^2 scale
             for p in model.velocity.parameters():
@@ -368,20 +368,13 @@ def test_time_grid_is_uniform_unshifted_and_moves_towards_the_shifted_end():
         shift_time(u, 0.0)
 
 
-@pytest.mark.parametrize(
-    "make",
-    [
-        lambda s: small_model(placement="tiling", time_shift=s),
-        lambda s: DenseFlowModel(DenseFlowConfig(2, 16, cond_dim=4, dim=32, depth=1, heads=2, time_shift=s)),
-    ],
-    ids=["sfm-tiling", "dense"],
-)
+@pytest.mark.parametrize("make", FLOW_MODELS.values(), ids=FLOW_MODELS.keys())
 def test_time_shift_moves_training_times_and_the_sampler_grid_alike(make):
     x, cond = batch(b=256)
     seen = {}
     for shift in (1.0, 4.0):
         torch.manual_seed(0)
-        model = make(shift)
+        model = make(time_shift=shift)
         times = []
         model.velocity.register_forward_pre_hook(
             lambda _, args, times=times: times.append(args[1].detach().clone())
