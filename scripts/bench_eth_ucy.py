@@ -97,6 +97,13 @@ def add_common_args(p: argparse.ArgumentParser, default_steps: int = 3000) -> No
     p.add_argument("--dim", type=int, default=None, help="flow transformer width (sfm and dense)")
     p.add_argument("--depth", type=int, default=None, help="flow transformer blocks (sfm and dense)")
     p.add_argument("--sample-steps", type=int, default=None, help="ODE steps at sampling")
+    p.add_argument(
+        "--time-shift",
+        type=float,
+        default=None,
+        help="move the flow's training times and sampling steps towards the noise (>1) or the data (<1), "
+        "sfm and dense (lerobot_sfm.flow.shift_time; default 1: uniform)",
+    )
     p.add_argument("--num-atoms", type=int, default=None, help="M, sfm dictionary size")
     p.add_argument("--max-atom-len", type=int, default=None, help="K, sfm longest atom")
     p.add_argument("--sparse", type=float, default=1.0, help="sfm event budget weight lambda_s")
@@ -204,6 +211,8 @@ def settings(args: argparse.Namespace) -> dict:
     for key in ("dim", "depth", "sample_steps"):
         if getattr(args, key) is not None:
             net[key] = getattr(args, key)
+    if args.time_shift not in (None, 1.0):  # only when asked: rows saved before it existed stay reusable
+        net["time_shift"] = args.time_shift
     for key in ("num_atoms", "max_atom_len"):
         if getattr(args, key) is not None:
             sfm[key] = getattr(args, key)

@@ -5,6 +5,7 @@ per scene): what is checked is that every method gets a finite row in ``results.
 Markdown table, not the numbers themselves (those come from the full runs).
 """
 
+import argparse
 import json
 import math
 import shutil
@@ -14,6 +15,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from test_bench_generation import script
 
 from lerobot_sfm.dense import DenseFlowConfig, DenseFlowModel
 from lerobot_sfm.forecast import PACE_FLOOR, Forecaster, first_distinct, representative_samples
@@ -286,6 +288,25 @@ def test_bench_rows_are_reused_across_processes_and_only_with_the_same_settings(
         [*cmd[:-2], "--residual", "--methods", "sfm"], capture_output=True, text=True, timeout=120, cwd=REPO
     )
     assert proc.returncode != 0 and "cfg differ" in proc.stderr
+    # a shared flow option changes both flows' rows and reaches their models
+    proc = subprocess.run(
+        [*cmd[:-2], "--time-shift", "3", "--methods", "dense"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=REPO,
+    )
+    assert proc.returncode != 0 and "cfg differ" in proc.stderr
+    bench = script("bench_eth_ucy")
+
+    def settings(*flags):
+        parser = argparse.ArgumentParser()
+        bench.add_common_args(parser)
+        return bench.settings(parser.parse_args(["--out", str(out), "--smoke", *flags]))
+
+    assert "time_shift" not in settings()["net"], "rows saved before the option existed stay reusable"
+    for method in ("sfm", "dense"):
+        assert bench.build(method, 2, 8, 12, settings("--time-shift", "3")).config.time_shift == 3.0
 
 
 def test_bench_row_does_not_depend_on_the_rows_computed_before_it(shared_data, tmp_path):
