@@ -1,10 +1,51 @@
-"""Command-line options that the B4 and B5 scripts share (B2, B3 and B6 share ``bench_eth_ucy``'s), and the
-``--set field=value`` parser of the checkpoint diagnostics (``chunk_errors``, ``action_gaps``)."""
+"""Command-line options that the B4 and B5 scripts share (B2, B3 and B6 share ``bench_eth_ucy``'s), the
+``--set field=value`` parser of the checkpoint diagnostics (``chunk_errors``, ``action_gaps``), and
+what every benchmark's ``results.json`` records of the code and packages it ran on."""
 
 from __future__ import annotations
 
 import argparse
+import importlib.metadata
+import platform
+import subprocess
 from pathlib import Path
+
+# the packages that decide a training's and an evaluation's numbers: a fresh install within
+# pyproject.toml's ranges moved B1's config from 0.360 to 0.307 (docs/benchmarks.md), so every run
+# says what it ran on
+RECORDED_PACKAGES = ("torch", "lerobot", "gym-pusht", "pymunk", "gymnasium", "numpy", "datasets", "pyarrow")
+REPO = Path(__file__).resolve().parents[1]
+
+
+def package_versions() -> dict[str, str]:
+    """Python's and :data:`RECORDED_PACKAGES`' installed versions ("not installed" where absent), and
+    ``commit``: the checkout's git commit, with ``+changes`` when tracked files differ from it."""
+    versions = {"python": platform.python_version()}
+    for name in RECORDED_PACKAGES:
+        try:
+            versions[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            versions[name] = "not installed"
+    versions["commit"] = git_commit()
+    return versions
+
+
+def git_commit() -> str:
+    """``HEAD``'s hash (``+changes`` if tracked files are modified), or why there is none."""
+    try:
+        head = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True, check=True
+        )
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            cwd=REPO,
+            capture_output=True,
+            text=True,
+            check=True,
+        )
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown (not a git checkout, or git is missing)"
+    return head.stdout.strip() + ("+changes" if dirty.stdout.strip() else "")
 
 
 def add_model_args(parser: argparse.ArgumentParser, batch_size: int) -> None:

@@ -35,6 +35,7 @@ import time
 from pathlib import Path
 
 import torch
+from bench_args import package_versions
 from torch import Tensor
 from tqdm.auto import tqdm
 
@@ -703,6 +704,7 @@ def protocol(args: argparse.Namespace, cfg: dict, **extra) -> dict:
         "val_windows": args.val_windows,
         "seed": args.seed,
         "torch_threads": torch.get_num_threads(),
+        "packages": package_versions(),
         **cfg,
         **extra,
     }

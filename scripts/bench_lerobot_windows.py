@@ -48,7 +48,7 @@ from dataclasses import fields
 from pathlib import Path
 
 import torch
-from bench_args import add_model_args, add_run_args, model_sizes
+from bench_args import add_model_args, add_run_args, model_sizes, package_versions
 
 from lerobot_sfm import viz
 from lerobot_sfm.data.windows import make_windows, split_tracks
@@ -351,6 +351,7 @@ def main(argv: list[str] | None = None) -> dict:
     md = table(rows, args.samples, units)
     protocol = {
         "benchmark": "B4",
+        "packages": package_versions(),
         "smoke": args.smoke,
         "source": source,
         "obs": args.obs,

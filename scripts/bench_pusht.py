@@ -21,17 +21,17 @@ episode's) and writes ``results.json`` and ``results.md`` under ``--out``; logs 
 from __future__ import annotations
 
 import argparse
-import importlib.metadata
 import json
 import math
 import os
-import platform
 import shutil
 import statistics
 import subprocess
 import sys
 import time
 from pathlib import Path
+
+from bench_args import package_versions
 
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
@@ -408,23 +408,6 @@ def table(rows: list[dict]) -> str:
             f"| {r['predict_action_chunk_ms']:.2f} | {r['select_action_ms']:.2f} | {ratio} |"
         )
     return "\n".join(lines)
-
-
-# the packages that decide a training's and an evaluation's numbers: a fresh install within
-# pyproject.toml's ranges moved B1's config from 0.360 to 0.307 (docs/benchmarks.md), so every run
-# says what it ran on
-RECORDED_PACKAGES = ("torch", "lerobot", "gym-pusht", "pymunk", "gymnasium", "numpy", "datasets", "pyarrow")
-
-
-def package_versions() -> dict[str, str]:
-    """Python's and :data:`RECORDED_PACKAGES`' installed versions ("not installed" where absent)."""
-    versions = {"python": platform.python_version()}
-    for name in RECORDED_PACKAGES:
-        try:
-            versions[name] = importlib.metadata.version(name)
-        except importlib.metadata.PackageNotFoundError:
-            versions[name] = "not installed"
-    return versions
 
 
 def main(argv: list[str] | None = None) -> dict:

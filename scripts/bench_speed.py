@@ -39,6 +39,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import bench_pusht  # noqa: E402  (B1's latency function, flags and dataset defaults)
+from bench_args import package_versions  # noqa: E402
 
 STEP_COUNTS = (1, 2, 4, 10)
 
@@ -354,6 +355,7 @@ def main(argv: list[str] | None = None) -> dict:
             "latency_calls": args.latency_calls,
             "accuracy_frames": args.accuracy_frames,
             "smoke": args.smoke,
+            "packages": package_versions(),
         },
         "latency": [],
         "ode_steps": [],

@@ -51,7 +51,7 @@ import time
 from pathlib import Path
 
 import torch
-from bench_args import add_model_args, add_run_args, model_sizes
+from bench_args import add_model_args, add_run_args, model_sizes, package_versions
 from torch import Tensor
 
 from lerobot_sfm import viz
@@ -420,6 +420,7 @@ def main(argv: list[str] | None = None) -> dict:
     md = table(rows, list(FRACTIONS), counts, args.draws)
     protocol = {
         "benchmark": "B5",
+        "packages": package_versions(),
         "smoke": args.smoke,
         "source": source,
         "trajectories": n_real,

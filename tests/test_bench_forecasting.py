@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from test_bench_generation import script
+from test_bench_generation import assert_records_its_environment, script
 
 from lerobot_sfm.dense import DenseFlowConfig, DenseFlowModel
 from lerobot_sfm.forecast import PACE_FLOOR, Forecaster, first_distinct, representative_samples
@@ -233,6 +233,7 @@ def run_script(name: str, out: Path, *extra: str, stdout: list | None = None) ->
     if stdout is not None:
         stdout.append(proc.stdout)
     assert result["protocol"]["smoke"] and result["protocol"]["samples"] == 20
+    assert_records_its_environment(result["protocol"])
     for r in result["results"]:
         assert all(math.isfinite(r[k]) and r[k] >= 0 for k in ("ade", "fde", "fde_ade")), r
     for m in result["average"].values():

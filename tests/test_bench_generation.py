@@ -1,9 +1,11 @@
 """B4 (LeRobot/RLDS windows) and B5 (unconditional generation) smoke runs, the JSD histogram, ``sfm plot``."""
 
+import importlib.metadata
 import importlib.util
 import json
 import math
 import os
+import platform
 import subprocess
 import sys
 from argparse import Namespace
@@ -35,6 +37,15 @@ def script(name: str):
     return module
 
 
+def assert_records_its_environment(protocol: dict) -> None:
+    """A results.json protocol names the installed torch and Python and the checkout's commit."""
+    packages = protocol["packages"]
+    assert packages["torch"] == importlib.metadata.version("torch")
+    assert packages["python"] == platform.python_version()
+    head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True, check=True)
+    assert packages["commit"].removesuffix("+changes") == head.stdout.strip()
+
+
 def run_script(name: str, *args: str) -> subprocess.CompletedProcess:
     env = dict(os.environ, HF_HUB_OFFLINE="1", OMP_NUM_THREADS="1")
     cmd = [sys.executable, str(REPO / "scripts" / f"{name}.py"), *args]
@@ -55,6 +66,7 @@ def test_b4_smoke_so101_state(shared_data, tmp_path):
     )
     result = json.loads((out / "results.json").read_text())
     p = result["protocol"]
+    assert_records_its_environment(p)
     assert p["benchmark"] == "B4" and p["smoke"] and p["obs"] == 8 and p["pred"] == 12 and p["stride"] == 20
     episodes = p["episodes"]
     assert all(episodes[s] for s in ("train", "val", "test")), "4 episodes still give a test episode"
@@ -97,6 +109,7 @@ def test_b5_smoke_lasa_jsd_at_three_fractions(tmp_path):
     proc = run_script("bench_unconditional", "--out", str(out), "--smoke", "--save-forecasts")
     result = json.loads((out / "results.json").read_text())
     p = result["protocol"]
+    assert_records_its_environment(p)
     assert p["benchmark"] == "B5" and p["fractions"] == [0.05, 0.1, 0.2] and p["trajectories"] == 21
     rows = {r["method"]: r for r in result["results"]}
     methods = [f"{m} ({f})" for m in ("sfm", "dense") for f in ("displacement", "absolute")]

@@ -1,15 +1,13 @@
 """scripts/bench_pusht.py --smoke: train, evaluate and time sfm and act end to end, table and JSON."""
 
-import importlib.metadata
 import json
-import platform
 import shutil
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
-from test_bench_generation import script
+from test_bench_generation import assert_records_its_environment, script
 from test_pusht_data import REPO_ID, hf_env, state_dataset
 
 REPO = Path(__file__).resolve().parents[1]
@@ -30,11 +28,7 @@ def test_bench_smoke_writes_table_and_json(tmp_path_factory, tmp_path):
     assert "--policy.energy_tau=0.1" in result["protocol"]["policy_flags"]["sfm"], (
         "sfm flags from configs/pusht_sfm.json"
     )
-    packages = result["protocol"]["packages"]
-    assert (
-        packages["torch"] == importlib.metadata.version("torch")
-        and packages["python"] == platform.python_version()
-    )
+    assert_records_its_environment(result["protocol"])
     rows = {r["policy"]: r for r in result["results"]}
     assert set(rows) == {"sfm", "act"}
     for r in rows.values():
@@ -75,6 +69,7 @@ def test_bench_smoke_writes_table_and_json(tmp_path_factory, tmp_path):
     proc = subprocess.run(speed, env=hf_env(tmp_path), capture_output=True, text=True, timeout=300, cwd=REPO)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
     b7_result = json.loads((b7 / "results.json").read_text())
+    assert_records_its_environment(b7_result["protocol"])
     assert [r["policy"] for r in b7_result["latency"]] == ["sfm", "act"]
     assert [r["steps"] for r in b7_result["ode_steps"]] == [1, 2, 4, 10]
     assert b7_result["ode_steps"][-1]["l2_to_10_steps"] == 0.0, (
