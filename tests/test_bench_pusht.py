@@ -336,3 +336,47 @@ def test_action_gaps_name_what_a_dataset_without_keypoints_lacks(pusht_pixels_da
     gaps = script("action_gaps")
     with pytest.raises(SystemExit, match=r"lacks \['observation.environment_state'\].*convert_pusht.py"):
         gaps.demonstration_gaps(REPO_ID, pusht_pixels_dataset)
+
+
+def test_nearest_demonstration_replays_each_frames_own_chunk_and_plays_lerobot_evals_episodes(
+    pusht_dataset, tmp_path
+):
+    """The bank's lookup of a frame's own observation gives back that frame's demonstrated actions,
+    padded with the episode's last action past its end; a short closed-loop run writes its row."""
+    import numpy as np
+
+    from lerobot_sfm.data.lerobot_features import load_lerobot_tracks
+
+    nearest = script("nearest_demo_pusht")
+    bank = nearest.demonstration_bank(str(pusht_dataset), chunk=16)
+    state = load_lerobot_tracks(pusht_dataset, "observation.state").tracks[0].T.numpy()
+    keypoints = load_lerobot_tracks(pusht_dataset, "observation.environment_state").tracks[0].T.numpy()
+    action = load_lerobot_tracks(pusht_dataset, "action").tracks[0].T.numpy()
+    assert len(bank["features"]) == sum(len(t.T) for t in load_lerobot_tracks(pusht_dataset, "action").tracks)
+    moving = [t for t in range(1, len(state) - 16) if np.abs(state[t] - state[t - 1]).sum() > 1.0][:5]
+    assert moving, "episode 0 moves"
+    for t in moving:
+        features = nearest.observation_features(state[t - 1], state[t], keypoints[t - 1], keypoints[t])
+        np.testing.assert_allclose(
+            nearest.nearest_chunk(bank, features, state[t], k=1), action[t : t + 16], atol=1e-4
+        )
+    last = len(state) - 1
+    np.testing.assert_allclose(bank["chunks"][last], np.repeat(action[last:], 16, 0), atol=1e-6)
+    # begun at another position, the same chunk moved by the offset; k nearest averaged stay a chunk
+    t = moving[0]
+    features = nearest.observation_features(state[t - 1], state[t], keypoints[t - 1], keypoints[t])
+    shifted = nearest.nearest_chunk(bank, features, state[t] + 10.0, k=1)
+    np.testing.assert_allclose(shifted, action[t : t + 16] + 10.0, atol=1e-4)
+    assert nearest.nearest_chunk(bank, features, state[t], k=4).shape == (16, 2)
+
+    out = tmp_path / "nearest"
+    row = nearest.main(
+        ["--root", str(pusht_dataset), "--out", str(out), "--episodes", "2", "--max-steps", "12"]
+    )
+    saved = json.loads((out / "results.json").read_text())
+    assert saved["row"] == row and len(row["max_rewards"]) == 2
+    assert all(0.0 <= r <= 1.0 for r in row["max_rewards"]) and row["best_episode"] == max(row["max_rewards"])
+    assert saved["protocol"]["seed"] == 1000 and saved["protocol"]["frames"] == len(bank["features"])
+    assert_records_its_environment(saved["protocol"])
+    with pytest.raises(SystemExit):
+        nearest.main(["--root", str(pusht_dataset), "--out", str(out), "--n-action-steps", "17"])
