@@ -75,12 +75,16 @@ def nearest_chunk(bank: dict[str, np.ndarray], features: np.ndarray, state: np.n
     return (weights[:, None, None] * moved).sum(0) / weights.sum()
 
 
-def play(bank: dict[str, np.ndarray], seed: int, n_action_steps: int, k: int, max_steps: int) -> float:
-    """One episode of gym-pusht from ``seed``; its best reward."""
+def make_env(max_steps: int):
+    """gym-pusht's PushT-v0 with B1's observation, ``max_steps`` steps an episode."""
     import gym_pusht  # noqa: F401  (registers PushT-v0)
     import gymnasium as gym
 
-    env = gym.make("gym_pusht/PushT-v0", obs_type="environment_state_agent_pos", max_episode_steps=max_steps)
+    return gym.make("gym_pusht/PushT-v0", obs_type="environment_state_agent_pos", max_episode_steps=max_steps)
+
+
+def play(env, bank: dict[str, np.ndarray], seed: int, n_action_steps: int, k: int, max_steps: int) -> float:
+    """One episode of ``env`` reset from ``seed`` (the reset alone sets the start state); its best reward."""
     obs, _ = env.reset(seed=seed)
     previous, queue, best = obs, [], 0.0
     for _ in range(max_steps):
@@ -97,7 +101,6 @@ def play(bank: dict[str, np.ndarray], seed: int, n_action_steps: int, k: int, ma
         best = max(best, float(reward))
         if terminated or truncated:
             break
-    env.close()
     return best
 
 
@@ -117,7 +120,11 @@ def main(argv: list[str] | None = None) -> dict:
 
     bank = demonstration_bank(args.root, args.chunk)
     seeds = range(args.seed, args.seed + args.episodes)
-    best = [play(bank, s, args.n_action_steps, args.k, args.max_steps) for s in tqdm(seeds, desc="episodes")]
+    env = make_env(args.max_steps)
+    best = [
+        play(env, bank, s, args.n_action_steps, args.k, args.max_steps) for s in tqdm(seeds, desc="episodes")
+    ]
+    env.close()
     row = {
         "avg_max_reward": statistics.fmean(best),
         "avg_max_reward_se": statistics.stdev(best) / len(best) ** 0.5 if len(best) > 1 else 0.0,
