@@ -63,6 +63,13 @@ def add_model_args(parser: argparse.ArgumentParser, batch_size: int) -> None:
         type=int,
         help="noise draws per trajectory in the flow's loss (default 1)",
     )
+    parser.add_argument(
+        "--time-shift",
+        dest="time_shift",
+        type=float,
+        help="move the flow's training times and sampling steps towards the noise (>1) or the data (<1), "
+        "sfm and dense alike (lerobot_sfm.flow.shift_time; default 1: uniform)",
+    )
 
 
 # The SFMConfig fields SFMPolicy reads each time it samples a chunk, so that a loaded policy's config
@@ -93,7 +100,7 @@ def parse_settings(text: str) -> dict:
     return settings
 
 
-MODEL_ARGS = ("num_atoms", "max_atom_len", "dim", "depth", "flow_draws")
+MODEL_ARGS = ("num_atoms", "max_atom_len", "dim", "depth", "flow_draws", "time_shift")
 
 
 def model_sizes(args: argparse.Namespace, preset: dict) -> dict:

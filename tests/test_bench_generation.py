@@ -131,12 +131,14 @@ def test_b5_smoke_lasa_jsd_at_three_fractions(tmp_path):
 
 def test_b5_sfm_variants_build_the_options_they_name():
     b5 = script("bench_unconditional")
-    sizes = Namespace(smoke=True, num_atoms=None, max_atom_len=None, dim=None, depth=None, flow_draws=None)
-    drawn = Namespace(**{**vars(sizes), "flow_draws": 3})
+    unset = dict(num_atoms=None, max_atom_len=None, dim=None, depth=None, flow_draws=None, time_shift=None)
+    sizes = Namespace(smoke=True, **unset)
+    drawn = Namespace(**{**vars(sizes), "flow_draws": 3, "time_shift": 3.0})
     for method in (*b5.SFM_VARIANTS, "dense"):
-        assert b5.build(method, 2, 20, "goal", sizes).config.flow_draws == 1
-        assert b5.build(method, 2, 20, "goal", drawn).config.flow_draws == 3, (
-            "--flow-draws reaches every method"
+        plain, given = (b5.build(method, 2, 20, "goal", a).config for a in (sizes, drawn))
+        assert (plain.flow_draws, plain.time_shift) == (1, 1.0)
+        assert (given.flow_draws, given.time_shift) == (3, 3.0), (
+            "--flow-draws and --time-shift reach every method"
         )
     for method, options in b5.SFM_VARIANTS.items():
         model = b5.build(method, 2, 20, "displacement", sizes)
