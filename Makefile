@@ -4,7 +4,7 @@
 PY := .venv/bin/python
 export PYTHONUNBUFFERED := 1
 
-.PHONY: setup demo test test-quick lint clean
+.PHONY: setup demo test test-quick lint lock clean
 
 setup:
 	@./scripts/setup_env.sh
@@ -20,6 +20,9 @@ test-quick: setup
 
 lint: setup
 	$(PY) -m ruff check . && $(PY) -m ruff format --check .
+
+lock: setup  # pin constraints.txt to this environment (after a deliberate upgrade)
+	{ grep '^#' constraints.txt; $(PY) -m pip freeze --exclude-editable; } > constraints.txt.new && mv constraints.txt.new constraints.txt
 
 clean:
 	rm -rf outputs .pytest_cache .ruff_cache

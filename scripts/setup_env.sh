@@ -1,10 +1,13 @@
 #!/usr/bin/env bash
 # Creates .venv/ at the repo root with a Python >= 3.12 and installs the project into it.
-# A second run with the same dependency set returns in a second (the stamp below).
+# Pins every package to constraints.txt (SFM_UNPINNED=1: pyproject.toml's ranges only). A second run
+# with the same dependency set returns in a second (the stamp below).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 venv=.venv
-stamp="$venv/.installed-$(cat pyproject.toml scripts/setup_env.sh | sha256sum | cut -c1-16)"
+pins=(-c constraints.txt)
+if [ -n "${SFM_UNPINNED:-}" ]; then pins=(); fi
+stamp="$venv/.installed-$(cat pyproject.toml constraints.txt scripts/setup_env.sh <(echo "${pins[*]-}") | sha256sum | cut -c1-16)"
 if [ -f "$stamp" ]; then exit 0; fi
 
 find_python() {
@@ -40,6 +43,12 @@ MSG
   "$py" -m venv "$venv"
 fi
 "$venv/bin/python" -m pip install --quiet --upgrade pip
-"$venv/bin/python" -m pip install --progress-bar off -e '.[dev]'
+if ! "$venv/bin/python" -m pip install --progress-bar off -e '.[dev]' ${pins[@]+"${pins[@]}"}; then
+  if [ ${#pins[@]} -gt 0 ]; then
+    echo "error: installing under constraints.txt's pins failed (a pinned version without a wheel for this" >&2
+    echo "platform or Python?). SFM_UNPINNED=1 make setup installs within pyproject.toml's ranges instead." >&2
+  fi
+  exit 1
+fi
 rm -f "$venv"/.installed-*
 touch "$stamp"
