@@ -3,6 +3,7 @@ and the moving average of weights a policy can sample with."""
 
 from __future__ import annotations
 
+import copy
 import math
 import warnings
 from collections.abc import Callable
@@ -67,15 +68,20 @@ def fit(
     progress: bool = True,
     desc: str = "train",
     warn_diverged: bool = True,
+    ema_decay: float = 0.0,
 ) -> list[dict[str, float]]:
     """Minimise ``loss_fn(step)`` (a per-sample loss and its parts) for ``steps`` steps.
 
     Returns one dict per step with the mean loss, its parts and the step's learning rate (``lr``),
     for plots and tests. Warns where the run diverged (:func:`diverged`), unless ``warn_diverged``
-    is off (a caller that trains again instead).
+    is off (a caller that trains again instead). With ``ema_decay > 0`` a moving average of the
+    weights is folded in after every step (:func:`ema_decay_at`, as the policy's) and ``module``
+    ends holding it instead of the last step's weights; 0 (the default) trains exactly as before.
     """
     if steps < 1:
         raise ValueError(f"steps must be >= 1, got {steps}")
+    ema_decay_at(0, ema_decay)  # a decay outside [0, 1) is refused before any step is taken
+    average = copy.deepcopy(module).requires_grad_(False) if ema_decay else None
     opt = torch.optim.AdamW(module.parameters(), lr=lr, weight_decay=weight_decay)
     warmup = min(warmup, max(steps // 10, 1))
 
@@ -97,11 +103,15 @@ def fit(
         rate = opt.param_groups[0]["lr"]
         opt.step()
         sched.step()
+        if average is not None:
+            ema_update(average, module, ema_decay_at(step, ema_decay))
         row = {"loss": float(loss.detach())} | {k: float(v.detach().mean()) for k, v in parts.items()}
         row["lr"] = rate
         history.append(row)
         if step % 20 == 0:
             bar.set_postfix(loss=f"{row['loss']:.4f}", rec=f"{row.get('psi_rec', float('nan')):.4f}")
+    if average is not None:
+        module.load_state_dict(average.state_dict())
     module.eval()
     message = diverged(history) if warn_diverged else None  # a caller that retries checks it itself
     if message:

@@ -194,7 +194,15 @@ def train(model, y: Tensor, valid: Tensor, args, progress: bool) -> float:
         return model.loss(y[idx], valid[idx])
 
     start = time.perf_counter()
-    fit(model, loss_fn, args.steps, lr=args.lr, progress=progress, desc=type(model).__name__)
+    fit(
+        model,
+        loss_fn,
+        args.steps,
+        lr=args.lr,
+        progress=progress,
+        desc=type(model).__name__,
+        ema_decay=args.ema_decay,
+    )
     return time.perf_counter() - start
 
 
@@ -292,6 +300,13 @@ def main(argv: list[str] | None = None) -> dict:
         "--frames", nargs="+", choices=FRAMES, default=list(FRAMES[:2]), help="each method is trained in each"
     )
     add_model_args(parser, batch_size=32)
+    parser.add_argument(
+        "--ema-decay",
+        type=float,
+        default=0.0,
+        help="every method: generate with a moving average of the weights of this decay (lerobot_sfm.train.fit; "
+        "default 0: the last step's weights)",
+    )
     parser.add_argument("--bins", type=int, default=16, help="histogram bins per axis")
     parser.add_argument(
         "--draws", type=int, help="independent generations per fraction (default 5; --smoke 2)"
@@ -449,6 +464,7 @@ def main(argv: list[str] | None = None) -> dict:
         "steps": args.steps,
         "batch_size": args.batch_size,
         "lr": args.lr,
+        "ema_decay": args.ema_decay,
         "models": models,
         "decode_continuity": args.decode_continuity,
         "decode_each_step": args.decode_each_step,
