@@ -349,6 +349,8 @@ def main(argv: list[str] | None = None) -> dict:
     args = parser.parse_args(argv)
     if args.sample_steps and min(args.sample_steps) < 1:
         parser.error(f"--sample-steps must be >= 1 each, got {args.sample_steps}")
+    if not 0 <= args.ema_decay < 1:
+        parser.error(f"--ema-decay must be in [0, 1) (0: the last step's weights), got {args.ema_decay}")
     if args.temperature and min(args.temperature) < 0:
         parser.error(f"--temperature must be >= 0 each, got {args.temperature}")
     torch.set_num_threads(args.threads)

@@ -83,11 +83,12 @@ def make_env(max_steps: int):
     return gym.make("gym_pusht/PushT-v0", obs_type="environment_state_agent_pos", max_episode_steps=max_steps)
 
 
-def play(env, bank: dict[str, np.ndarray], seed: int, n_action_steps: int, k: int, max_steps: int) -> float:
-    """One episode of ``env`` reset from ``seed`` (the reset alone sets the start state); its best reward."""
+def play(env, bank: dict[str, np.ndarray], seed: int, n_action_steps: int, k: int) -> float:
+    """One episode of ``env`` reset from ``seed`` (the reset alone sets the start state), until it
+    ends or the env's own step limit truncates it; its best reward."""
     obs, _ = env.reset(seed=seed)
     previous, queue, best = obs, [], 0.0
-    for _ in range(max_steps):
+    while True:
         if not queue:
             features = observation_features(
                 previous["agent_pos"],
@@ -100,8 +101,7 @@ def play(env, bank: dict[str, np.ndarray], seed: int, n_action_steps: int, k: in
         obs, reward, terminated, truncated, _ = env.step(queue.pop(0))
         best = max(best, float(reward))
         if terminated or truncated:
-            break
-    return best
+            return best
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -121,9 +121,7 @@ def main(argv: list[str] | None = None) -> dict:
     bank = demonstration_bank(args.root, args.chunk)
     seeds = range(args.seed, args.seed + args.episodes)
     env = make_env(args.max_steps)
-    best = [
-        play(env, bank, s, args.n_action_steps, args.k, args.max_steps) for s in tqdm(seeds, desc="episodes")
-    ]
+    best = [play(env, bank, s, args.n_action_steps, args.k) for s in tqdm(seeds, desc="episodes")]
     env.close()
     row = {
         "avg_max_reward": statistics.fmean(best),

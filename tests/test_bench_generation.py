@@ -243,3 +243,11 @@ def test_sfm_plot_library_checkpoint_and_forecasts(tmp_path, capsys):
     (tmp_path / "junk.npz").write_bytes(b"not a zip")
     assert sfm(["plot", str(tmp_path / "junk.npz")]) == 2
     assert "--save-forecasts" in capsys.readouterr().err
+
+
+def test_b5_refuses_an_ema_decay_outside_zero_to_one(tmp_path, capsys):
+    b5 = script("bench_unconditional")
+    with pytest.raises(SystemExit):
+        b5.main(["--out", str(tmp_path), "--smoke", "--ema-decay", "1.0"])
+    assert "--ema-decay must be in [0, 1)" in capsys.readouterr().err
+    assert not any(tmp_path.iterdir()), "refused before anything is written"
