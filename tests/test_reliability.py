@@ -36,7 +36,33 @@ NOISE = ("torchcodec", "ffmpeg", "libav")
 
 
 def run_ok(cmd: list[str], tmp: Path, timeout: int = 300) -> subprocess.CompletedProcess:
-    out = subprocess.run(cmd, env=hf_env(tmp), capture_output=True, text=True, timeout=timeout, cwd=REPO)
+    """Run ``cmd`` in its own process group; past ``timeout`` the group gets SIGTERM, then SIGKILL.
+    A launcher's workers (DDP ranks) outlive a SIGKILL of the launcher alone and would keep their
+    memory and a core for the rest of the suite (seen once: rank 1 stuck in gloo's teardown after
+    "End of training", rank 0 gone); torch's elastic agent starts each rank in a session of its own
+    and kills them on SIGTERM, which is why that comes first."""
+    proc = subprocess.Popen(
+        cmd,
+        env=hf_env(tmp),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=REPO,
+        start_new_session=True,
+    )
+    try:
+        stdout, stderr = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGTERM)
+        try:
+            stdout, stderr = proc.communicate(timeout=30)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            stdout, stderr = proc.communicate()
+        pytest.fail(
+            f"{' '.join(cmd)}\nstill running after {timeout} s, killed\n{stdout[-2000:]}\n{stderr[-4000:]}"
+        )
+    out = subprocess.CompletedProcess(cmd, proc.returncode, stdout, stderr)
     assert out.returncode == 0, f"{' '.join(cmd)}\n{out.stdout[-2000:]}\n{out.stderr[-4000:]}"
     return out
 
