@@ -1,5 +1,6 @@
 """Reliability and scale: multi-process training, crash safety, bad inputs, safe loading, fuzzing."""
 
+import contextlib
 import json
 import os
 import shutil
@@ -62,6 +63,10 @@ def run_ok(cmd: list[str], tmp: Path, timeout: int = 300) -> subprocess.Complete
         pytest.fail(
             f"{' '.join(cmd)}\nstill running after {timeout} s, killed\n{stdout[-2000:]}\n{stderr[-4000:]}"
         )
+    except BaseException:  # Ctrl-C: the group, in a session of its own, would not get the SIGINT
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)
+        raise
     out = subprocess.CompletedProcess(cmd, proc.returncode, stdout, stderr)
     assert out.returncode == 0, f"{' '.join(cmd)}\n{out.stdout[-2000:]}\n{out.stderr[-4000:]}"
     return out
