@@ -24,9 +24,11 @@ from torch import Tensor, nn
 from .flow import (
     ConditionedTransformer,
     check_time_shift,
+    endpoint,
     interpolate,
     mean_over_draws,
     repeat_draws,
+    self_conditioning_input,
     shift_time,
     sinusoidal,
 )
@@ -52,6 +54,8 @@ class DenseFlowConfig:
             (:func:`lerobot_sfm.flow.shift_time`): above 1 nearer the noise, below 1 nearer the data,
             1 uniform (the default).
         flow_draws: noise draws per trajectory, averaged (as :class:`SFMModelConfig`'s).
+        self_condition: the network also reads its previous endpoint estimate (as
+            :class:`SFMModelConfig`'s; :mod:`lerobot_sfm.flow`).
     """
 
     channels: int
@@ -68,6 +72,7 @@ class DenseFlowConfig:
     sampler: str = "euler"
     time_shift: float = 1.0
     flow_draws: int = 1
+    self_condition: bool = False
 
     def __post_init__(self) -> None:
         self.validate()
@@ -99,7 +104,14 @@ class DenseVelocityNet(ConditionedTransformer):
     """
 
     def __init__(
-        self, length: int, channels: int, dim: int = 128, depth: int = 3, heads: int = 4, cond_dim: int = 0
+        self,
+        length: int,
+        channels: int,
+        dim: int = 128,
+        depth: int = 3,
+        heads: int = 4,
+        cond_dim: int = 0,
+        self_condition: bool = False,
     ) -> None:
         super().__init__()
         self.length, self.dim = length, dim
@@ -111,6 +123,8 @@ class DenseVelocityNet(ConditionedTransformer):
         )
         self.position = nn.Linear(dim, dim)
         self.add_conditioned_layers(dim, depth, heads, cond_dim, out_features=channels)
+        if self_condition:  # registered last: without it a seed gives the same weights as before
+            self.add_self_condition(channels)
 
     def forward(
         self,
@@ -119,11 +133,13 @@ class DenseVelocityNet(ConditionedTransformer):
         context: Tensor | None = None,
         drop: Tensor | None = None,
         valid_len: Tensor | None = None,
+        previous: Tensor | None = None,
     ) -> Tensor:
         b = z_t.shape[0]
         if valid_len is None:
             valid_len = torch.full((b,), float(self.length), device=z_t.device)
         tokens = self.step_in(z_t.transpose(1, 2)) + self.position(self.positions)[None]
+        tokens = self.embed_previous(tokens, None if previous is None else previous.transpose(1, 2))
         time = self.time(sinusoidal(t * 1000, self.dim))
         return self.head(self.features(tokens, time, context, drop, valid_len)).transpose(1, 2)
 
@@ -148,7 +164,13 @@ class DenseFlowModel(nn.Module):
         self.config = c = config
         self.context_encoder = context_encoder(c)
         self.velocity = DenseVelocityNet(
-            c.length, c.channels, c.dim, c.depth, c.heads, cond_dim=c.dim if c.cond_dim else 0
+            c.length,
+            c.channels,
+            c.dim,
+            c.depth,
+            c.heads,
+            cond_dim=c.dim if c.cond_dim else 0,
+            self_condition=c.self_condition,
         )
 
     # ----------------------------------------------------------------------------- input checks
@@ -169,8 +191,9 @@ class DenseFlowModel(nn.Module):
         h: Tensor | None,
         drop: Tensor | None = None,
         valid_len: Tensor | None = None,
+        previous: Tensor | None = None,
     ) -> Tensor:
-        return self.velocity(z, t, h, drop, valid_len)
+        return self.velocity(z, t, h, drop, valid_len, previous)
 
     def loss(
         self, x: Tensor, valid: Tensor | None = None, cond: Tensor | None = None
@@ -192,7 +215,13 @@ class DenseFlowModel(nn.Module):
         t = shift_time(torch.rand(b * draws, device=x.device), c.time_shift)
         z_t, v_target = interpolate(z0, x, t)
         drop = torch.rand(b * draws, device=x.device) < c.p_uncond if h is not None else None
-        v = self.velocity_field(z_t, t, h, drop, timeline_length(valid))
+        length = timeline_length(valid)
+        previous = None
+        if c.self_condition:
+            previous = self_conditioning_input(
+                lambda: endpoint(z_t, t, self.velocity_field(z_t, t, h, drop, length))
+            )
+        v = self.velocity_field(z_t, t, h, drop, length, previous)
         fm = mean_over_draws(((v - v_target) ** 2 * mask).sum((1, 2)) / count, draws)
         with torch.no_grad():
             x_end = z_t + (1 - t)[:, None, None] * v

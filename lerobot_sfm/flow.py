@@ -12,6 +12,11 @@ tokens with AdaLN conditioning on ``c = MLP(t) + h + length``, and a head back t
 per token. Tokens carry no per-atom table, so a pruned (smaller) dictionary needs no change.
 
 Guidance: ``v = v_null + s (v_cond - v_null)``, where ``v_null`` uses a learned null context.
+
+Self-conditioning (Chen, Zhang & Hinton 2022, "Analog Bits"), optional: the network also reads its
+own previous estimate of the clean endpoint. In training, half the rows get the estimate of a first
+pass that saw none (zeros), without gradient, and the other half zeros; in sampling, each step gets
+the endpoint that the step before it implied (:func:`lerobot_sfm.model.sample_flow`).
 """
 
 from __future__ import annotations
@@ -126,6 +131,7 @@ class ConditionedTransformer(nn.Module):
         self.modulation_out = nn.Linear(dim, 2 * dim)
         self.head = nn.Linear(dim, out_features)
         self.context_token = None  # see add_context_token
+        self.previous_in = None  # see add_self_condition
         for layer in (self.modulation_out, self.head):
             nn.init.zeros_(layer.weight)
             nn.init.zeros_(layer.bias)
@@ -135,6 +141,28 @@ class ConditionedTransformer(nn.Module):
         attends to (beside the AdaLN modulation, which scales and shifts all tokens alike). Call it
         after every other layer, so that a seed gives the other layers the weights it gave before."""
         self.context_token = nn.Linear(self.dim, self.dim)
+
+    def add_self_condition(self, in_features: int) -> None:
+        """Register ``previous_in``: the embedding of the network's previous endpoint estimate
+        (self-conditioning), ``in_features`` per token. Zero-initialised, so an untrained one adds
+        nothing; call it after every other layer, so that a seed gives the other layers the weights
+        it gave before."""
+        self.previous_in = nn.Linear(in_features, self.dim)
+        nn.init.zeros_(self.previous_in.weight)
+        nn.init.zeros_(self.previous_in.bias)
+
+    def embed_previous(self, tokens: Tensor, previous: Tensor | None) -> Tensor:
+        """``tokens`` plus the embedded previous estimate ``previous`` (``(B, N, in_features)``, laid
+        out as the tokens; None: no estimate yet, read as zeros), for a self-conditioned network."""
+        if self.previous_in is None:
+            if previous is not None:
+                raise ValueError(
+                    "this network was built without self_condition=True, so it cannot read a previous estimate"
+                )
+            return tokens
+        if previous is None:
+            previous = tokens.new_zeros(*tokens.shape[:2], self.previous_in.in_features)
+        return tokens + self.previous_in(previous)
 
     def context_embedding(self, context: Tensor | None, drop: Tensor | None, batch: int) -> Tensor:
         """``(B, dim)``: the embedded context, or the learned null context (none, or where ``drop``)."""
@@ -177,6 +205,8 @@ class VelocityNet(ConditionedTransformer):
         context_token: the context also enters as a token (:meth:`add_context_token`).
         hint: each atom token also embeds an ``L``-vector of context features of its own
             (``forward``'s ``hint``, ``(B, M, L)``), added to the embedding of its onset row.
+        self_condition: each atom token also embeds its row of the previous endpoint estimate
+            (``forward``'s ``previous``, ``(B, M, L)``; :func:`self_conditioning_input`).
 
     With ``time_tokens``, step ``t``'s token is the sum of the embeddings of the atoms whose onset
     probability sits in column ``t`` (``Z_t[:, t]^T`` times the atom tokens) plus a position
@@ -198,6 +228,7 @@ class VelocityNet(ConditionedTransformer):
         time_tokens: bool = False,
         context_token: bool = False,
         hint: bool = False,
+        self_condition: bool = False,
     ) -> None:
         super().__init__()
         self.length, self.dim = length, dim
@@ -223,6 +254,8 @@ class VelocityNet(ConditionedTransformer):
             self.hint_in = nn.Linear(length, dim)
             nn.init.zeros_(self.hint_in.weight)
             nn.init.zeros_(self.hint_in.bias)
+        if self_condition:
+            self.add_self_condition(length)
 
     def forward(
         self,
@@ -234,6 +267,7 @@ class VelocityNet(ConditionedTransformer):
         drop: Tensor | None = None,
         valid_len: Tensor | None = None,
         hint: Tensor | None = None,
+        previous: Tensor | None = None,
     ) -> Tensor:
         b = z_t.shape[0]
         if valid_len is None:
@@ -247,6 +281,7 @@ class VelocityNet(ConditionedTransformer):
             if self.hint_in is None:
                 raise ValueError("this network was built without hint=True, so it cannot read a hint")
             tokens = tokens + self.hint_in(hint)
+        tokens = self.embed_previous(tokens, previous)
         if self.step_head is None:
             return self.head(self.features(tokens, time, context, drop, valid_len))
         m = z_t.shape[1]
@@ -257,6 +292,16 @@ class VelocityNet(ConditionedTransformer):
 
 
 VelocityFn = Callable[[Tensor, Tensor], Tensor]
+
+
+def self_conditioning_input(first_pass: Callable[[], Tensor], rate: float = 0.5) -> Tensor:
+    """The previous-estimate input of one training batch: for a random ``rate`` of the rows, the
+    endpoint estimate ``first_pass()`` gives (the network fed no estimate), without gradient, as
+    Analog Bits trains it; zeros for the rest, so the network also learns to start from none."""
+    with torch.no_grad():
+        estimate = first_pass().detach()
+    keep = torch.rand(estimate.shape[0], device=estimate.device) < rate
+    return estimate * keep.to(estimate.dtype).view(-1, *([1] * (estimate.dim() - 1)))
 
 
 def guided(velocity: Callable[[Tensor, Tensor, bool], Tensor], scale: float) -> VelocityFn:

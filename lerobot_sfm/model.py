@@ -31,6 +31,7 @@ from .flow import (
     interpolate,
     mean_over_draws,
     repeat_draws,
+    self_conditioning_input,
     shift_time,
 )
 from .placement import (
@@ -106,6 +107,10 @@ class SFMModelConfig:
             ``Psi(R_flow)``), averaged per trajectory (MAR's ``diffusion_batch_mul``, Li et al. 2024):
             more draws lower the variance of the flow's gradient at the same batch of data, for
             ``flow_draws`` passes of the velocity network; the dictionary side runs once.
+        self_condition: the velocity network also reads its own previous estimate of the clean
+            placement (Analog Bits' self-conditioning, Chen et al. 2022; :mod:`lerobot_sfm.flow`):
+            training feeds half the rows the estimate of a first pass without gradient, sampling
+            each step the endpoint the step before implied. One more network pass in training.
         detach_target: stop the flow target's gradient into the dictionary side (ablation).
         null_weight: weight of "no owner" in the gate's soft backward.
         time_tokens: give the velocity network one token per time step beside the atom tokens
@@ -169,6 +174,7 @@ class SFMModelConfig:
     sampler: str = "euler"
     time_shift: float = 1.0
     flow_draws: int = 1
+    self_condition: bool = False
     detach_target: bool = False
     null_weight: float = 0.25
     time_tokens: bool = False
@@ -345,8 +351,8 @@ def sample_flow(
 
     The sampler of :class:`SFMModel` (``rows = M``, placements) and of the dense ablation (``rows =
     C``, coordinates): ``model`` has ``config`` (``length``, ``sigma``, ``guidance``,
-    ``sample_steps``, ``sampler``), ``check_inputs``, ``encode_context`` and ``velocity_field``.
-    ``noise`` fixes ``Z_0`` (zeros: the deterministic sample; samples of one context are
+    ``sample_steps``, ``sampler``, ``self_condition``), ``check_inputs``, ``encode_context`` and
+    ``velocity_field``. ``noise`` fixes ``Z_0`` (zeros: the deterministic sample; samples of one context are
     consecutive rows); without it ``Z_0`` is drawn with std ``temperature * sigma`` (0 gives the
     deterministic sample too). ``valid_len`` ``(B * num_samples,)`` is each sample's timeline length
     (default ``L``). ``known`` ``(B, rows, L)`` with ``known_mask`` ``(B, 1, L)`` fixes those steps
@@ -357,6 +363,9 @@ def sample_flow(
     support (the tiling's nearest legal chain); every Euler step then heads for that point instead
     of the endpoint itself, ``v = (snap(Z_t + (1 - t) v) - Z_t) / (1 - t)``, so the last step lands
     on it exactly. Euler only: Heun's last step calls the field at ``t = 1``, where this one is undefined.
+
+    A self-conditioned network (``config.self_condition``) reads, at each call, the endpoint
+    ``Z_t + (1 - t) v`` of the velocity the previous call returned (none at the first step).
 
     Differentiable where the caller has gradients on (best-of-K tuning,
     :meth:`lerobot_sfm.forecast.Forecaster.tune_best_of`); the models' samplers turn them off.
@@ -384,8 +393,10 @@ def sample_flow(
     inside = (torch.arange(c.length, device=device)[None] < valid_len[:, None]).to(noise.dtype)[:, None]
     null = torch.ones(n, dtype=torch.bool, device=device)
 
+    previous: Tensor | None = None  # the self-conditioned network's last endpoint estimate
+
     def velocity(z: Tensor, t: Tensor, use_null: bool) -> Tensor:
-        return model.velocity_field(z, t, h, null if use_null else None, valid_len)
+        return model.velocity_field(z, t, h, null if use_null else None, valid_len, previous)
 
     project = None
     if known is not None or known_mask is not None:
@@ -418,6 +429,17 @@ def sample_flow(
         def fn(z: Tensor, t: Tensor) -> Tensor:
             remaining = (1 - t).view(-1, 1, 1)  # t < 1 at every Euler step
             return (snap(z + remaining * flow(z, t), inside) - z) / remaining
+
+    if c.self_condition:
+        field = fn
+
+        def fn(z: Tensor, t: Tensor) -> Tensor:
+            # every network call of a step (guidance's two included) reads the endpoint the previous
+            # step's final velocity implied: with snap, the chain it headed for
+            nonlocal previous
+            v = field(z, t)
+            previous = endpoint(z, t, v).detach()
+            return v
 
     return integrate(fn, noise, steps or c.sample_steps, method, project, c.time_shift), inside
 
@@ -494,6 +516,7 @@ class SFMModel(nn.Module):
             time_tokens=c.time_tokens,
             context_token=c.context_token,
             hint=c.context_hint,
+            self_condition=c.self_condition,
         )
         self.residual = (
             ResidualCorrection(c.channels, c.dim if c.cond_dim else 0, c.encoder_hidden)
@@ -595,9 +618,11 @@ class SFMModel(nn.Module):
         h: Tensor | None,
         drop: Tensor | None = None,
         valid_len: Tensor | None = None,
+        previous: Tensor | None = None,
     ) -> Tensor:
-        """``dZ/dt`` at ``(z, t)``: the network's output, or the velocity its endpoint implies."""
-        return self.velocity_from(self.flow_head(z, t, h, drop, valid_len), z, t)
+        """``dZ/dt`` at ``(z, t)``: the network's output, or the velocity its endpoint implies
+        (``previous``: the self-conditioned network's previous endpoint estimate)."""
+        return self.velocity_from(self.flow_head(z, t, h, drop, valid_len, previous), z, t)
 
     def velocity_from(self, out: Tensor, z: Tensor, t: Tensor) -> Tensor:
         """``dZ/dt`` from the network's raw output: itself, or ``(E[R | Z_t] - Z_t) / (1 - t)`` where
@@ -621,6 +646,7 @@ class SFMModel(nn.Module):
         h: Tensor | None,
         drop: Tensor | None = None,
         valid_len: Tensor | None = None,
+        previous: Tensor | None = None,
     ) -> Tensor:
         """The velocity network's raw ``(B, M, L)`` output: velocities, onset logits or endpoints (``flow_output``)."""
         d = self.dictionary
@@ -629,7 +655,7 @@ class SFMModel(nn.Module):
             hint = self.context_match(h)
             if drop is not None:  # the null context carries no hint either
                 hint = hint * (~drop).to(hint.dtype)[:, None, None]
-        return self.velocity(z, t, d.soft_widths(), d.effective_atoms(), h, drop, valid_len, hint)
+        return self.velocity(z, t, d.soft_widths(), d.effective_atoms(), h, drop, valid_len, hint, previous)
 
     def context_readout_trajectory(self, h: Tensor) -> Tensor:
         """``(B, C, L)``: the trajectory the read-out says from context features ``h`` (``context_probe``)."""
@@ -679,7 +705,12 @@ class SFMModel(nn.Module):
         z_t, v_target = interpolate(z0, target, t)
         drop = torch.rand(b * draws, device=x.device) < c.p_uncond if h is not None else None
         valid_len = onsets_draws.sum((1, 2))
-        out = self.flow_head(z_t, t, h_draws, drop, valid_len)
+        previous = None
+        if c.self_condition:
+            previous = self_conditioning_input(
+                lambda: self.flow_endpoint(self.flow_head(z_t, t, h_draws, drop, valid_len), z_t, t)
+            )
+        out = self.flow_head(z_t, t, h_draws, drop, valid_len, previous)
         if c.flow_output == "posterior":
             fm = onset_cross_entropy(out, target, onsets_draws[:, 0]) / valid_len.clamp(min=1)
         else:
@@ -711,6 +742,7 @@ class SFMModel(nn.Module):
         start: Tensor | None = None,
         start_weight: float = 0.0,
         continuity: float = 0.0,
+        transition: Tensor | None = None,
         target: Tensor | None = None,
         target_weight: float = 0.0,
         each_step: bool = False,
@@ -732,6 +764,9 @@ class SFMModel(nn.Module):
         squared error ``sum ||target - D(R)||^2`` against a trajectory ``target`` ``(B, C, L)`` the
         chunk should say (a policy: the context read-out's, :meth:`context_readout_trajectory`)
         prices how far the composition lies from it, so a large weight gives the tiling of ``target``.
+        ``transition`` ``(M, M)`` prices atom ``j'`` right after atom ``j`` on top of that: for instance
+        the training chains' bigram prior ``-log P(j' | j)`` (:func:`lerobot_sfm.placement.chain_transitions`,
+        :func:`lerobot_sfm.placement.bigram_costs`), times a weight.
 
         ``each_step`` (tiling) decodes the chain at every Euler step, not only at the end: each step
         heads for the legal chain nearest the flow's current endpoint (:func:`sample_flow`'s
@@ -753,10 +788,10 @@ class SFMModel(nn.Module):
                     f"{target_weight}"
                 )
             if (
-                start_weight or continuity or target_weight or each_step
+                start_weight or continuity or target_weight or each_step or transition is not None
             ) and self.config.placement != "tiling":
                 raise ValueError(
-                    "start_weight, continuity, target_weight and each_step decode the tiling's chain: use "
+                    "start_weight, continuity, transition, target_weight and each_step decode the tiling's chain: use "
                     "placement='tiling'"
                 )
             if target_weight and target is None:
@@ -768,7 +803,12 @@ class SFMModel(nn.Module):
             with self.dictionary.frozen():
                 d = self.dictionary
                 atoms, widths = d.effective_atoms(), d.integer_widths()
-                transition = continuity * continuity_costs(atoms, widths) if continuity else None
+                m = d.num_atoms
+                if transition is not None and tuple(transition.shape) != (m, m):
+                    raise ValueError(f"transition must be (M, M) = ({m}, {m}), got {tuple(transition.shape)}")
+                if continuity:
+                    geometric = continuity * continuity_costs(atoms, widths)
+                    transition = geometric if transition is None else transition.to(atoms) + geometric
                 batch = options.get("batch_size") or (cond.shape[0] if cond is not None else 1)
                 first_gap = None
                 if start is not None and start_weight:

@@ -248,6 +248,30 @@ def best_chain(cost: Tensor, valid: Tensor, widths: Tensor, transition: Tensor |
     return events
 
 
+def chain_transitions(events: Tensor) -> Tensor:
+    """``(M, M)`` counts of atom ``j'`` as the next event after atom ``j`` (by onset) over the binary
+    placements ``events`` ``(B, M, L)``: the chains' bigram statistics."""
+    m = events.shape[1]
+    counts = torch.zeros(m * m, dtype=torch.long, device=events.device)
+    for row in events:
+        atoms, onsets = torch.nonzero(row > 0.5, as_tuple=True)
+        chain = atoms[torch.argsort(onsets)]
+        counts += torch.bincount(chain[:-1] * m + chain[1:], minlength=m * m)
+    return counts.view(m, m).to(events.dtype)
+
+
+def bigram_costs(counts: Tensor, smoothing: float = 1.0) -> Tensor:
+    """``(M, M)`` ``-log P(j' | j)`` in nats, ``P`` the bigram frequencies ``counts`` with ``smoothing``
+    added to every pair (so a pair never seen costs much, not infinitely much): as
+    :func:`best_chain`'s ``transition``, a Markov prior over which atom may follow which."""
+    if smoothing <= 0:
+        raise ValueError(
+            f"smoothing must be > 0 (a pair never seen would cost infinitely much), got {smoothing}"
+        )
+    p = (counts + smoothing) / (counts.sum(1, keepdim=True) + smoothing * counts.shape[1])
+    return -p.log()
+
+
 def event_ends(effective_atoms: Tensor, widths: Tensor) -> tuple[Tensor, Tensor]:
     """Start points ``a_j = dt_j[:, 0]`` and end points ``b_j = dt_j[:, wbar_j - 1]``, ``(M, C)`` each."""
     last = (widths.detach().round().long() - 1).clamp(0, effective_atoms.shape[-1] - 1)

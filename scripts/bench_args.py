@@ -70,6 +70,14 @@ def add_model_args(parser: argparse.ArgumentParser, batch_size: int) -> None:
         help="move the flow's training times and sampling steps towards the noise (>1) or the data (<1), "
         "sfm and dense alike (lerobot_sfm.flow.shift_time; default 1: uniform)",
     )
+    parser.add_argument(
+        "--self-condition",
+        dest="self_condition",
+        action="store_true",
+        default=None,
+        help="the flow network also reads its own previous endpoint estimate, sfm and dense alike "
+        "(Analog Bits' self-conditioning: SFMModelConfig.self_condition; default off)",
+    )
 
 
 # The SFMConfig fields SFMPolicy reads each time it samples a chunk, so that a loaded policy's config
@@ -100,7 +108,7 @@ def parse_settings(text: str) -> dict:
     return settings
 
 
-MODEL_ARGS = ("num_atoms", "max_atom_len", "dim", "depth", "flow_draws", "time_shift")
+MODEL_ARGS = ("num_atoms", "max_atom_len", "dim", "depth", "flow_draws", "time_shift", "self_condition")
 
 
 def model_sizes(args: argparse.Namespace, preset: dict) -> dict:

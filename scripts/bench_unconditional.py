@@ -64,6 +64,7 @@ from lerobot_sfm.frames import (
 )
 from lerobot_sfm.metrics import histogram_edges, jsd, occupancy_histogram
 from lerobot_sfm.model import SFMModel, SFMModelConfig
+from lerobot_sfm.placement import bigram_costs, chain_transitions
 from lerobot_sfm.train import fit
 
 REPO = Path(__file__).resolve().parents[1]
@@ -99,6 +100,7 @@ OPTION_LABELS = {
     "steps": "{} steps",
     "temperature": "temperature {:g}",
     "continuity": "continuity {:g}",
+    "bigram": "bigram prior {:g}",
     "each_step": "chain at each step",
 }
 
@@ -247,6 +249,23 @@ def generate(model, lengths: Tensor, frame: Frame, **options) -> list[Tensor]:
     return crop(frame.to_physical(y, lengths), lengths)
 
 
+@torch.no_grad()
+def training_bigram(model: SFMModel, y: Tensor, valid: Tensor) -> Tensor:
+    """``(M, M)`` ``-log P(next atom | atom)`` over the tiling's chains of the training trajectories
+    ``y`` (model frame): which atoms follow which in the data's own accounts."""
+    model.eval()
+    return bigram_costs(chain_transitions(model.infer_placement(y, valid, sample=False)))
+
+
+def sampling_options(options: dict, bigram: Tensor | None) -> dict:
+    """A row's options as the model's sampler takes them: ``bigram`` (a weight) becomes the chain's
+    ``transition`` prices, that weight times the training chains' bigram prior."""
+    options = dict(options)
+    if "bigram" in options:
+        options["transition"] = options.pop("bigram") * bigram
+    return options
+
+
 def crop(x: Tensor, lengths: Tensor) -> list[Tensor]:
     """``(N, C, L)`` to one ``(C, length)`` trajectory per row."""
     return [x[i, :, : int(n)].clone() for i, n in enumerate(lengths.tolist())]
@@ -310,6 +329,15 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--bins", type=int, default=16, help="histogram bins per axis")
     parser.add_argument(
         "--draws", type=int, help="independent generations per fraction (default 5; --smoke 2)"
+    )
+    parser.add_argument(
+        "--decode-bigram",
+        type=float,
+        nargs="+",
+        default=[0.0],
+        help="tiling methods: one row per weight of the training chains' bigram prior -log P(next atom | "
+        "atom) in the choice of the sampled chain (lerobot_sfm.placement.bigram_costs; SFMModel."
+        "sample_placement's transition), from the same training",
     )
     parser.add_argument(
         "--decode-continuity",
@@ -402,14 +430,17 @@ def main(argv: list[str] | None = None) -> dict:
         models[name] = model.config.to_dict()
         tiling = isinstance(model, SFMModel) and model.config.placement == "tiling"
         weights = args.decode_continuity if tiling else [0.0]
+        priors = args.decode_bigram if tiling else [0.0]
         each_step = [False, True] if tiling and args.decode_each_step else [False]
         settings = [
-            {"steps": s, "temperature": t, "continuity": w, "each_step": e}
+            {"steps": s, "temperature": t, "continuity": w, "bigram": p, "each_step": e}
             for s in args.sample_steps or [None]
             for t in args.temperature or [None]
             for w in weights
+            for p in priors
             for e in each_step
         ]
+        bigram = training_bigram(model, frame.to_model(x, valid), valid) if any(priors) else None
         for setting in settings:  # a row per setting; the model's own where a setting is None, 0 or False
             options = {k: v for k, v in setting.items() if v or (k == "temperature" and v is not None)}
             row_name = ", ".join([name, *(OPTION_LABELS[k].format(v) for k, v in options.items())])
@@ -418,7 +449,7 @@ def main(argv: list[str] | None = None) -> dict:
                 vals = []
                 for d in range(args.draws):
                     torch.manual_seed(args.seed + 7 + 1000 * d + n)
-                    gen = generate(model, draw_lengths(n, d), frame, **options)
+                    gen = generate(model, draw_lengths(n, d), frame, **sampling_options(options, bigram))
                     vals.append(histogram_jsd(real, gen, args.bins))
                     if f == FRACTIONS[-1] and d == 0:
                         shown[row_name] = gen
@@ -469,6 +500,7 @@ def main(argv: list[str] | None = None) -> dict:
         "ema_decay": args.ema_decay,
         "models": models,
         "decode_continuity": args.decode_continuity,
+        "decode_bigram": args.decode_bigram,
         "decode_each_step": args.decode_each_step,
         "sample_steps": args.sample_steps,
         "temperature": args.temperature,

@@ -181,6 +181,17 @@ def test_b5_decode_continuity_and_sample_steps_add_rows_from_the_same_training(t
     assert each["train_s"] == snapped["sfm-tiling (goal)"]["train_s"], "from the same training"
     assert not any(name.startswith("dense") and "each step" in name for name in snapped), "tiling only"
 
+    priced = {r["method"]: r for r in b5.main([*argv, "--decode-bigram", "0", "3"])["results"]}
+    assert priced["sfm-tiling (goal)"]["jsd"] == rows["sfm-tiling (goal)"]["jsd"], "the plain row as before"
+    prior = priced["sfm-tiling (goal), bigram prior 3"]
+    assert prior["train_s"] == priced["sfm-tiling (goal)"]["train_s"], "from the same training"
+    assert prior["jsd"] != rows["sfm-tiling (goal)"]["jsd"], "the prior changes the generated chains"
+    assert not any(name.startswith("dense") and "bigram" in name for name in priced), "tiling only"
+
+    conditioned = b5.main([*argv, "--self-condition"])
+    for name, config in conditioned["protocol"]["models"].items():
+        assert config["self_condition"], f"--self-condition reaches {name}"
+
 
 @pytest.mark.parametrize("name", ["displacement", "absolute", "goal"])
 def test_b5_frames_round_trip_trajectories_of_different_lengths(name):

@@ -7,7 +7,14 @@ from torch import nn
 from lerobot_sfm.dense import DenseFlowConfig, DenseFlowModel
 from lerobot_sfm.flow import integrate, mean_over_draws, repeat_draws, shift_time, time_grid
 from lerobot_sfm.model import SFMModel, SFMModelConfig, medoid, sample_flow
-from lerobot_sfm.placement import best_chain, continuity_costs, event_ends, tile
+from lerobot_sfm.placement import (
+    best_chain,
+    bigram_costs,
+    chain_transitions,
+    continuity_costs,
+    event_ends,
+    tile,
+)
 
 
 def small_model(**kw) -> SFMModel:
@@ -420,6 +427,10 @@ def test_sampling_bad_inputs_raise_value_errors():
         model.sample_placement(cond, 1, continuity=1.0)  # the encoder's placement is thresholded
     with pytest.raises(ValueError, match="decode the tiling's chain"):
         model.sample_placement(cond, 1, each_step=True)
+    with pytest.raises(ValueError, match="decode the tiling's chain"):
+        model.sample_placement(cond, 1, transition=torch.zeros(m, m))
+    with pytest.raises(ValueError, match=r"transition must be \(M, M\) = \(8, 8\)"):
+        tiling.sample_placement(cond, 1, transition=torch.zeros(m, m + 1))
     with pytest.raises(ValueError, match="needs the 'euler' sampler"):
         tiling.sample_placement(cond, 1, each_step=True, sampler="heun")
 
@@ -755,3 +766,112 @@ def test_endpoint_parameterised_flows_learn_which_atom_starts_where(flow_output)
     after = flow_loss()
     assert after < 0.5 * before, (before, after)
     assert_legal_chains(model.sample_placement(cond, 2), model.dictionary.integer_widths().round(), [16] * 12)
+
+
+@pytest.mark.parametrize("kind", ["sfm", "dense"])
+def test_self_conditioning_reads_the_previous_estimate_in_training_and_sampling(kind):
+    """Both flows: the embedding starts at zero (weights otherwise as without the option), the loss
+    trains it, and the sampler hands each step the endpoint the step before implied."""
+
+    def make(**kw):
+        torch.manual_seed(0)
+        if kind == "sfm":
+            return small_model(placement="tiling", **kw)
+        return DenseFlowModel(DenseFlowConfig(2, 16, 4, dim=32, depth=1, heads=2, **kw))
+
+    plain, model = make(), make(self_condition=True)
+    rows = 8 if kind == "sfm" else 2
+    extra = {k: v for k, v in model.state_dict().items() if k not in plain.state_dict()}
+    assert set(extra) == {"velocity.previous_in.weight", "velocity.previous_in.bias"}
+    for name, value in plain.state_dict().items():
+        torch.testing.assert_close(model.state_dict()[name], value, msg=f"{name} moved with the option")
+    x, cond = batch()
+    if kind == "sfm":
+        model.dictionary.init_from_segments(x)
+    h = model.encode_context(cond)
+    z, t, previous = torch.randn(6, rows, 16), torch.rand(6), torch.randn(6, rows, 16)
+    torch.testing.assert_close(
+        model.velocity_field(z, t, h, previous=previous), model.velocity_field(z, t, h)
+    )
+    opt = torch.optim.SGD(model.parameters(), lr=0.1)  # past the zero head, the loss reaches the embedding
+    for _ in range(3):
+        opt.zero_grad()
+        model.loss(x, cond=cond)[0].mean().backward()
+        opt.step()
+    assert float(model.velocity.previous_in.weight.grad.abs().sum()) > 0, "the loss trains the embedding"
+    assert not torch.allclose(model.velocity_field(z, t, h, previous=previous), model.velocity_field(z, t, h))
+    with pytest.raises(ValueError, match="self_condition=True"):
+        plain.velocity_field(z, t, h, previous=previous)
+
+    # sampling: record what each network call was handed, against the endpoint of the call before
+    calls, field = [], model.velocity_field
+
+    def recording(z, t, h, drop=None, valid_len=None, previous=None):
+        v = field(z, t, h, drop, valid_len, previous)
+        calls.append((z, t, previous, v))
+        return v
+
+    model.velocity_field = recording
+    with torch.no_grad():
+        sample_flow(model, rows, cond[:2], num_samples=3, steps=4)
+    assert len(calls) == 4 and calls[0][2] is None, "one call a step, the first with no estimate"
+    for (z, t, _, v), (_, _, handed, _) in zip(calls[:-1], calls[1:], strict=True):
+        torch.testing.assert_close(handed, z + (1 - t).view(-1, 1, 1) * v)
+
+
+def test_self_conditioning_input_keeps_a_random_share_of_rows_without_gradient():
+    from lerobot_sfm.flow import self_conditioning_input
+
+    w = torch.ones(3, requires_grad=True)
+    estimate = torch.arange(1.0, 401.0).view(400, 1) * w  # a first pass with a graph
+    torch.manual_seed(0)
+    out = self_conditioning_input(lambda: estimate, rate=0.5)
+    kept = (out != 0).all(-1)
+    assert not out.requires_grad, "the estimate enters as a constant"
+    torch.testing.assert_close(out[kept], estimate[kept].detach())
+    assert (out[~kept] == 0).all()
+    assert 150 < int(kept.sum()) < 250, "about half the rows"
+    assert (self_conditioning_input(lambda: estimate, rate=0.0) == 0).all()
+
+
+def chain_of(pairs: list[tuple[int, int]], m: int = 3, length: int = 10) -> torch.Tensor:
+    """``(M, L)`` binary placement of events ``(atom, onset)``."""
+    events = torch.zeros(m, length)
+    for atom, onset in pairs:
+        events[atom, onset] = 1.0
+    return events
+
+
+def test_chain_transitions_count_each_next_event_and_bigram_costs_are_smoothed_frequencies():
+    events = torch.stack([chain_of([(0, 3), (2, 0), (1, 5)]), chain_of([(0, 0), (1, 4)]), chain_of([(1, 0)])])
+    counts = chain_transitions(events)
+    expected = torch.zeros(3, 3)
+    expected[2, 0], expected[0, 1] = 1, 2  # by onset: 2 -> 0 -> 1, then 0 -> 1; one event has no pair
+    torch.testing.assert_close(counts, expected)
+    costs = bigram_costs(counts, smoothing=1.0)
+    torch.testing.assert_close(costs[0], -torch.tensor([1 / 5, 3 / 5, 1 / 5]).log())
+    torch.testing.assert_close(
+        costs[1], torch.full((3,), float(torch.tensor(3.0).log()))
+    )  # never left: uniform
+    with pytest.raises(ValueError, match="smoothing must be > 0"):
+        bigram_costs(counts, smoothing=0.0)
+
+
+def test_a_transition_price_steers_the_sampled_chain_away_from_a_pair():
+    torch.manual_seed(0)
+    model = small_model(placement="tiling").eval()
+    x, cond = batch()
+    model.dictionary.init_from_segments(x)
+    noise = torch.randn(6, 8, 16, generator=torch.Generator().manual_seed(1))
+    free = model.sample_placement(cond, 1, noise=noise)
+    pairs = chain_transitions(free)
+    j, k = divmod(int(pairs.argmax()), 8)
+    assert pairs[j, k] > 0
+    price = torch.zeros(8, 8)
+    price[j, k] = 1e3
+    steered = model.sample_placement(cond, 1, noise=noise, transition=price)
+    assert chain_transitions(steered)[j, k] == 0, "the priced pair no longer follows itself"
+    assert_legal_chains(steered, model.dictionary.integer_widths(), [16] * 6)
+    torch.testing.assert_close(
+        model.sample_placement(cond, 1, noise=noise, transition=torch.zeros(8, 8)), free
+    )

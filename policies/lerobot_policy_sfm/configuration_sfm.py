@@ -89,6 +89,9 @@ class SFMConfig(PreTrainedConfig):
         flow_draws: noise draws per training chunk in the flow's loss terms, averaged
             (``SFMModelConfig.flow_draws``): a lower-variance flow gradient from the same batch, for
             that many passes of the flow network. Default 1.
+        self_condition: the flow network also reads its own previous estimate of the clean
+            placement (``SFMModelConfig.self_condition``, Analog Bits' self-conditioning): one more
+            network pass per training step, none at inference. Default False.
         sample_temperature: std of the flow's source noise at inference, in units of its training
             std (0: the deterministic chunk, ``Z_0 = 0``, every time). Default 1.0.
         hold_noise: draw the flow's source noise once per episode (at its first chunk, scaled by
@@ -217,6 +220,7 @@ class SFMConfig(PreTrainedConfig):
     sampler: str = "euler"
     time_shift: float = 1.0
     flow_draws: int = 1
+    self_condition: bool = False
     sample_temperature: float = 1.0
     hold_noise: bool = False
     decode_continuity: float = 0.0

@@ -126,6 +126,7 @@ class SFMPolicy(PreTrainedPolicy):
                 sampler=config.sampler,
                 time_shift=config.time_shift,
                 flow_draws=config.flow_draws,
+                self_condition=config.self_condition,
                 time_tokens=config.time_tokens,
                 context_token=config.context_token,
                 flow_output=config.flow_output,
