@@ -39,7 +39,8 @@ of it (encoder placements, composed): what a perfect placement flow would reach 
 
 Writes ``results.json``, ``results.md`` and ``generated.png`` (real vs generated at the largest
 fraction) under ``--out``; ``--save-forecasts`` also writes ``generated.npz`` (format in
-``lerobot_sfm/viz.py``; ``sfm plot <out>/generated.npz`` draws it again).
+``lerobot_sfm/viz.py``; ``sfm plot <out>/generated.npz`` draws it again), ``--save-models`` every
+fitted model (``<out>/models``; ``load_model``).
 """
 
 from __future__ import annotations
@@ -249,6 +250,43 @@ def generate(model, lengths: Tensor, frame: Frame, **options) -> list[Tensor]:
     return crop(frame.to_physical(y, lengths), lengths)
 
 
+MODEL_FORMAT = "lerobot_sfm.b5_model/1"
+
+
+def save_model(model, method: str, frame: str, path: Path) -> None:
+    """One fitted model (its method, frame, config and weights) to ``path``, written atomically."""
+    blob = {
+        "format": MODEL_FORMAT,
+        "method": method,
+        "frame": frame,
+        "config": model.config.to_dict(),
+        "state": model.state_dict(),
+    }
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(blob, tmp)
+    tmp.replace(path)  # a killed run never leaves a half-written file under the real name
+
+
+def load_model(path: Path) -> tuple[SFMModel | DenseFlowModel, dict]:
+    """A model written by ``save_model`` in eval mode, and its ``method`` and ``frame``."""
+    try:
+        blob = torch.load(path, map_location="cpu", weights_only=True)
+        if blob.get("format") != MODEL_FORMAT:
+            raise KeyError("format")
+        if blob["method"] == "dense":
+            model = DenseFlowModel(DenseFlowConfig(**blob["config"]))
+        else:
+            model = SFMModel(SFMModelConfig(**blob["config"]))
+        model.load_state_dict(blob["state"])
+    except (OSError, EOFError, RuntimeError, KeyError, TypeError, ValueError) as err:
+        raise SystemExit(
+            f"{path} is not a model saved by bench_unconditional.py --save-models ({err!r}): "
+            "train it again with --save-models"
+        ) from err
+    return model.eval(), {"method": blob["method"], "frame": blob["frame"]}
+
+
 @torch.no_grad()
 def training_bigram(model: SFMModel, y: Tensor, valid: Tensor) -> Tensor:
     """``(M, M)`` ``-log P(next atom | atom)`` over the tiling's chains of the training trajectories
@@ -264,6 +302,30 @@ def sampling_options(options: dict, bigram: Tensor | None) -> dict:
     if "bigram" in options:
         options["transition"] = options.pop("bigram") * bigram
     return options
+
+
+def score(
+    model, real: list[Tensor], lengths: Tensor, frame: Frame, counts: list[int], args, **options
+) -> tuple[dict[str, float], dict[str, float], list[Tensor]]:
+    """B5's score of a model: for each of ``FRACTIONS`` (``counts`` trajectories each), the mean and
+    std over ``args.draws`` draws of the JSD between ``real`` and that many samples, their lengths
+    drawn from the real ``lengths``; also the first draw of the largest set (for the picture).
+    Every draw is seeded from ``args.seed``, so every model meets the same lengths and noise seeds."""
+    mean, std, shown = {}, {}, []
+    for f, n in zip(FRACTIONS, counts, strict=True):
+        vals = []
+        for d in range(args.draws):
+            torch.manual_seed(args.seed + 7 + 1000 * d + n)
+            g = torch.Generator().manual_seed(args.seed + 1000 * d + n)
+            drawn = lengths[
+                torch.randint(len(lengths), (n,), generator=g)
+            ]  # the empirical length distribution
+            gen = generate(model, drawn, frame, **options)
+            vals.append(histogram_jsd(real, gen, args.bins))
+            if f == FRACTIONS[-1] and d == 0:
+                shown = gen
+        mean[str(f)], std[str(f)] = _mean_std(vals)
+    return mean, std, shown
 
 
 def crop(x: Tensor, lengths: Tensor) -> list[Tensor]:
@@ -329,6 +391,12 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--bins", type=int, default=16, help="histogram bins per axis")
     parser.add_argument(
         "--draws", type=int, help="independent generations per fraction (default 5; --smoke 2)"
+    )
+    parser.add_argument(
+        "--save-models",
+        action="store_true",
+        help="also write every fitted model to <out>/models/<method>_<frame>.pt (load_model reads it; "
+        "scripts/b5_flow_diagnostics.py examines an sfm one)",
     )
     parser.add_argument(
         "--decode-bigram",
@@ -404,10 +472,6 @@ def main(argv: list[str] | None = None) -> dict:
         flush=True,
     )
 
-    def draw_lengths(n: int, draw: int) -> Tensor:
-        g = torch.Generator().manual_seed(args.seed + 1000 * draw + n)
-        return lengths[torch.randint(n_real, (n,), generator=g)]  # the empirical length distribution
-
     def subsample_row(name: str, trajectories: list[Tensor]) -> dict:
         """JSD of random subsets of ``trajectories`` (one per real trajectory) of each fraction's size."""
         row = {"method": name, "jsd": {}, "jsd_std": {}, "train_s": None}
@@ -428,6 +492,8 @@ def main(argv: list[str] | None = None) -> dict:
         model = build(method, channels, length, frame.name, args)
         train_s = train(model, frame.to_model(x, valid), valid, args, progress)
         models[name] = model.config.to_dict()
+        if args.save_models:
+            save_model(model, method, frame.name, args.out / "models" / f"{method}_{frame.name}.pt")
         tiling = isinstance(model, SFMModel) and model.config.placement == "tiling"
         weights = args.decode_continuity if tiling else [0.0]
         priors = args.decode_bigram if tiling else [0.0]
@@ -444,16 +510,10 @@ def main(argv: list[str] | None = None) -> dict:
         for setting in settings:  # a row per setting; the model's own where a setting is None, 0 or False
             options = {k: v for k, v in setting.items() if v or (k == "temperature" and v is not None)}
             row_name = ", ".join([name, *(OPTION_LABELS[k].format(v) for k, v in options.items())])
-            row = {"method": row_name, "frame": frame.name, "jsd": {}, "jsd_std": {}, "train_s": train_s}
-            for f, n in zip(FRACTIONS, counts, strict=True):
-                vals = []
-                for d in range(args.draws):
-                    torch.manual_seed(args.seed + 7 + 1000 * d + n)
-                    gen = generate(model, draw_lengths(n, d), frame, **sampling_options(options, bigram))
-                    vals.append(histogram_jsd(real, gen, args.bins))
-                    if f == FRACTIONS[-1] and d == 0:
-                        shown[row_name] = gen
-                row["jsd"][str(f)], row["jsd_std"][str(f)] = _mean_std(vals)
+            mean, std, shown[row_name] = score(
+                model, real, lengths, frame, counts, args, **sampling_options(options, bigram)
+            )
+            row = {"method": row_name, "frame": frame.name, "jsd": mean, "jsd_std": std, "train_s": train_s}
             rows.append(row)
             print(f"[{row_name}] {json.dumps({k: v for k, v in row.items() if k != 'method'})}", flush=True)
         if isinstance(model, SFMModel):

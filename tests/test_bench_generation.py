@@ -262,3 +262,38 @@ def test_b5_refuses_an_ema_decay_outside_zero_to_one(tmp_path, capsys):
         b5.main(["--out", str(tmp_path), "--smoke", "--ema-decay", "1.0"])
     assert "--ema-decay must be in [0, 1)" in capsys.readouterr().err
     assert not any(tmp_path.iterdir()), "refused before anything is written"
+
+
+def test_b5_saved_model_reloads_and_the_flow_diagnostics_score_it_as_the_b5_script_does(tmp_path):
+    b5 = script("bench_unconditional")
+    out = tmp_path / "b5"
+    argv = [
+        "--out",
+        str(out),
+        "--smoke",
+        "--methods",
+        "sfm-tiling-endpoint",
+        "--frames",
+        "goal",
+        "--save-models",
+    ]
+    bench = b5.main(argv)
+    saved = out / "models" / "sfm-tiling-endpoint_goal.pt"
+    model, meta = b5.load_model(saved)
+    assert meta == {"method": "sfm-tiling-endpoint", "frame": "goal"}
+    assert model.config.to_dict() == bench["protocol"]["models"]["sfm-tiling-endpoint (goal)"]
+
+    diag = script("b5_flow_diagnostics").main([str(saved), "--out", str(tmp_path / "diag"), "--smoke"])
+    rows = {r["flow"]: r for r in diag["rows"]}
+    assert set(rows) == {"joint", "atoms", "steps"}
+    sfm = next(r for r in bench["results"] if r["method"] == "sfm-tiling-endpoint (goal)")
+    assert rows["joint"]["jsd"] == sfm["jsd"], "the saved model, scored as the B5 script scored it"
+    for r in rows.values():
+        assert 0 <= r["recovered"] <= 1 and 0 <= r["memorised"] <= 1
+    assert rows["atoms"]["train_s"] > 0 and rows["joint"]["train_s"] is None
+    assert (tmp_path / "diag" / "results.md").read_text().startswith("| flow |")
+
+    broken = tmp_path / "broken.pt"
+    broken.write_bytes(saved.read_bytes()[:100])
+    with pytest.raises(SystemExit, match="train it again with --save-models"):
+        b5.load_model(broken)
