@@ -20,8 +20,9 @@ row per flow:
   ``DenseVelocityNet``, on placements).
 
 For each: ``recovered``, the share of training chains that one endpoint estimate from ``Z_t`` at
-``t = 0.9`` (noise std 0.1 against onsets of 0.9) decodes to exactly (nearest legal chain); the
-share of its samples that equal a training chain; and B5's JSD at 5, 10 and 20 % (the B5 script's
+``t = 0.9`` (noise std 0.1 against onsets of 0.9) decodes to exactly (nearest legal chain); of its
+samples, the share that equal a training chain and the mean of ``Z_1`` at the events of the chain
+decoded from it (1: the flow lands on a chain); and B5's JSD at 5, 10 and 20 % (the B5 script's
 ``score``: the same lengths and seeds as its rows; its ``reconstructions`` row is what a flow that
 reproduced the chains would reach). Writes ``results.json`` and ``results.md``.
 """
@@ -49,7 +50,7 @@ from torch import Tensor, nn
 
 from lerobot_sfm.dense import DenseVelocityNet
 from lerobot_sfm.flow import interpolate
-from lerobot_sfm.model import SFMModel, SFMModelConfig
+from lerobot_sfm.model import SFMModel, SFMModelConfig, sample_flow
 from lerobot_sfm.placement import best_chain
 from lerobot_sfm.train import fit
 
@@ -128,13 +129,17 @@ def recovered(flow: SFMModel, chains: Tensor, seed: int) -> float:
 
 
 @torch.no_grad()
-def share_memorised(flow: SFMModel, chains: Tensor, samples: int, seed: int) -> float:
-    """Share of ``samples`` full-length samples whose chain equals one of ``chains``."""
+def sample_stats(flow: SFMModel, chains: Tensor, samples: int, seed: int) -> tuple[float, float]:
+    """Of ``samples`` full-length samples: the share whose chain equals one of ``chains``, and the
+    mean of the flow's endpoint ``Z_1`` at the events of the chain decoded from it (1 where the
+    flow lands on a chain, lower the more the nearest chain is a guess)."""
     flow.eval()
     torch.manual_seed(seed)
-    events = flow.sample_placement(None, samples, batch_size=1)
+    z1, inside = sample_flow(flow, flow.dictionary.num_atoms, None, samples, batch_size=1)
+    events = best_chain(1 - 2 * z1, inside[:, 0] > 0, flow.dictionary.integer_widths())
     known = {tuple(row.flatten().nonzero().flatten().tolist()) for row in chains}
-    return sum(tuple(row.flatten().nonzero().flatten().tolist()) in known for row in events) / samples
+    memorised = sum(tuple(row.flatten().nonzero().flatten().tolist()) in known for row in events)
+    return memorised / samples, float(z1[events > 0.5].mean())
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -155,6 +160,7 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--threads", type=int, default=1, help="torch threads")
     parser.add_argument("--smoke", action="store_true", help="3 LASA shapes, 3 training steps")
     args = parser.parse_args(argv)
+    package_versions()  # the code and packages this run starts with (read once)
     torch.set_num_threads(args.threads)
     args.steps = args.steps or (3 if args.smoke else 2000)
     args.draws = args.draws or (2 if args.smoke else 5)
@@ -192,24 +198,28 @@ def main(argv: list[str] | None = None) -> dict:
         row = {
             "flow": name,
             "recovered": recovered(flow, chains, args.seed),
-            "memorised": share_memorised(flow, chains, 2 * len(real), args.seed),
+            "memorised": None,
+            "z1_on_chain": None,
             "jsd": mean,
             "jsd_std": std,
             "train_s": train_s,
         }
+        row["memorised"], row["z1_on_chain"] = sample_stats(flow, chains, 2 * len(real), args.seed)
         rows.append(row)
         print(json.dumps(row), flush=True)
 
     lines = [
-        f"| flow | recovered at t = {RECOVERY_T} | samples equal to a training chain | "
+        f"| flow | recovered at t = {RECOVERY_T} | samples equal to a training chain | Z_1 at the chain's events | "
         + " | ".join(f"JSD @ {f:.0%} (n={n})" for f, n in zip(FRACTIONS, counts, strict=True))
         + " | train s |",
-        "|" + "---|" * (len(FRACTIONS) + 4),
+        "|" + "---|" * (len(FRACTIONS) + 5),
     ]
     for r in rows:
         cells = " | ".join(f"{r['jsd'][str(f)]:.4f} ± {r['jsd_std'][str(f)]:.4f}" for f in FRACTIONS)
         t = "-" if r["train_s"] is None else f"{r['train_s']:.0f}"
-        lines.append(f"| {r['flow']} | {r['recovered']:.2f} | {r['memorised']:.2f} | {cells} | {t} |")
+        lines.append(
+            f"| {r['flow']} | {r['recovered']:.2f} | {r['memorised']:.2f} | {r['z1_on_chain']:.2f} | {cells} | {t} |"
+        )
     md = "\n".join(lines)
     if args.smoke:
         md += "\n(smoke run: 3 training steps; these numbers say nothing about the flows)"

@@ -5,6 +5,7 @@ what every benchmark's ``results.json`` records of the code and packages it ran 
 from __future__ import annotations
 
 import argparse
+import functools
 import importlib.metadata
 import platform
 import subprocess
@@ -19,7 +20,15 @@ REPO = Path(__file__).resolve().parents[1]
 
 def package_versions() -> dict[str, str]:
     """Python's and :data:`RECORDED_PACKAGES`' installed versions ("not installed" where absent), and
-    ``commit``: the checkout's git commit, with ``+changes`` when tracked files differ from it."""
+    ``commit``: the checkout's git commit, with ``+changes`` when tracked files differ from it.
+
+    Read once per process, at the first call, which every script makes as it starts: a run records
+    the code it loaded, not what the checkout holds when it ends hours later."""
+    return dict(_versions_at_start())
+
+
+@functools.cache
+def _versions_at_start() -> dict[str, str]:
     versions = {"python": platform.python_version()}
     for name in RECORDED_PACKAGES:
         try:

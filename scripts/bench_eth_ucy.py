@@ -736,6 +736,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     add_common_args(p)
     args = p.parse_args(argv)
+    package_versions()  # the code and packages this run starts with (read once)
     torch.set_num_threads(args.threads)
     cfg = settings(args)
     limit = SMOKE_WINDOWS if args.smoke else None

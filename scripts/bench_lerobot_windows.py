@@ -270,6 +270,7 @@ def main(argv: list[str] | None = None) -> dict:
         seed="episode split and training seed",
     )
     args = parser.parse_args(argv)
+    package_versions()  # the code and packages this run starts with (read once)
     torch.set_num_threads(args.threads)
     args.steps = args.steps or (3 if args.smoke else 2000)
     args.guidance = args.guidance or ([1.0] if args.smoke else [1.0, 1.5])

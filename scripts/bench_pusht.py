@@ -468,6 +468,7 @@ def main(argv: list[str] | None = None) -> dict:
         "1 lets two policies train side by side on a 2-core machine without slowing each other",
     )
     args = parser.parse_args(argv)
+    package_versions()  # the code and packages this run starts with (read once)
     global THREADS
     THREADS = args.threads
     if args.smoke:

@@ -335,6 +335,7 @@ def main(argv: list[str] | None = None) -> dict:
         "--smoke", action="store_true", help="few calls and batches: checks the pipeline only"
     )
     args = parser.parse_args(argv)
+    package_versions()  # the code and packages this run starts with (read once)
     if args.smoke:
         args.latency_calls, args.accuracy_frames, args.train_batches = 3, 4, 3
         args.batch_size = 8

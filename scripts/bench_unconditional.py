@@ -443,6 +443,7 @@ def main(argv: list[str] | None = None) -> dict:
         smoke="3 LASA shapes, tiny models, 3 steps",
     )
     args = parser.parse_args(argv)
+    package_versions()  # the code and packages this run starts with (read once)
     if args.sample_steps and min(args.sample_steps) < 1:
         parser.error(f"--sample-steps must be >= 1 each, got {args.sample_steps}")
     if not 0 <= args.ema_decay < 1:

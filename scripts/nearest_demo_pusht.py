@@ -115,6 +115,7 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--k", type=int, default=1, help="nearest observations averaged (1: the nearest's chunk)")
     p.add_argument("--max-steps", type=int, default=300, help="steps per episode (B1: 300)")
     args = p.parse_args(argv)
+    package_versions()  # the code and packages this run starts with (read once)
     if not 1 <= args.n_action_steps <= args.chunk or args.k < 1:
         p.error("need 1 <= --n-action-steps <= --chunk and --k >= 1")
 

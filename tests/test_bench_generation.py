@@ -131,14 +131,22 @@ def test_b5_smoke_lasa_jsd_at_three_fractions(tmp_path):
 
 def test_b5_sfm_variants_build_the_options_they_name():
     b5 = script("bench_unconditional")
-    unset = dict(num_atoms=None, max_atom_len=None, dim=None, depth=None, flow_draws=None, time_shift=None)
+    unset = dict(
+        num_atoms=None,
+        max_atom_len=None,
+        dim=None,
+        depth=None,
+        flow_draws=None,
+        time_shift=None,
+        self_condition=None,
+    )
     sizes = Namespace(smoke=True, **unset)
-    drawn = Namespace(**{**vars(sizes), "flow_draws": 3, "time_shift": 3.0})
+    drawn = Namespace(**{**vars(sizes), "flow_draws": 3, "time_shift": 3.0, "self_condition": True})
     for method in (*b5.SFM_VARIANTS, "dense"):
         plain, given = (b5.build(method, 2, 20, "goal", a).config for a in (sizes, drawn))
-        assert (plain.flow_draws, plain.time_shift) == (1, 1.0)
-        assert (given.flow_draws, given.time_shift) == (3, 3.0), (
-            "--flow-draws and --time-shift reach every method"
+        assert (plain.flow_draws, plain.time_shift, plain.self_condition) == (1, 1.0, False)
+        assert (given.flow_draws, given.time_shift, given.self_condition) == (3, 3.0, True), (
+            "--flow-draws, --time-shift and --self-condition reach every method"
         )
     for method, options in b5.SFM_VARIANTS.items():
         model = b5.build(method, 2, 20, "displacement", sizes)
@@ -289,7 +297,7 @@ def test_b5_saved_model_reloads_and_the_flow_diagnostics_score_it_as_the_b5_scri
     sfm = next(r for r in bench["results"] if r["method"] == "sfm-tiling-endpoint (goal)")
     assert rows["joint"]["jsd"] == sfm["jsd"], "the saved model, scored as the B5 script scored it"
     for r in rows.values():
-        assert 0 <= r["recovered"] <= 1 and 0 <= r["memorised"] <= 1
+        assert 0 <= r["recovered"] <= 1 and 0 <= r["memorised"] <= 1 and math.isfinite(r["z1_on_chain"])
     assert rows["atoms"]["train_s"] > 0 and rows["joint"]["train_s"] is None
     assert (tmp_path / "diag" / "results.md").read_text().startswith("| flow |")
 
