@@ -317,9 +317,8 @@ def score(
         for d in range(args.draws):
             torch.manual_seed(args.seed + 7 + 1000 * d + n)
             g = torch.Generator().manual_seed(args.seed + 1000 * d + n)
-            drawn = lengths[
-                torch.randint(len(lengths), (n,), generator=g)
-            ]  # the empirical length distribution
+            # lengths from the empirical length distribution
+            drawn = lengths[torch.randint(len(lengths), (n,), generator=g)]
             gen = generate(model, drawn, frame, **options)
             vals.append(histogram_jsd(real, gen, args.bins))
             if f == FRACTIONS[-1] and d == 0:
