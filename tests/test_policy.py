@@ -286,6 +286,10 @@ def test_forward_reports_loss_and_energy_terms():
     assert probed.model.config.context_probe == 0.5, "--policy.context_probe reaches the model"
     assert probed.model.velocity.hint_in is not None, "--policy.context_hint reaches the model"
     assert probed.forward(train_batch())[1]["probe"] > 0, "the read-out's loss is logged"
+    conditioned = make_policy(self_condition=True)
+    assert conditioned.model.velocity.previous_in is not None, "--policy.self_condition reaches the model"
+    assert torch.isfinite(conditioned.forward(train_batch())[0])
+    assert conditioned.eval().predict_action_chunk(observation(train_batch(seed=1))).isfinite().all()
 
 
 def test_observation_noise_perturbs_the_flows_context_in_training_only():
