@@ -112,6 +112,13 @@ def train_flow(flow: SFMModel, chains: Tensor, steps: int, batch_size: int, lr: 
     return time.perf_counter() - start
 
 
+def nearest_chain(flow: SFMModel, z: Tensor, valid: Tensor) -> Tensor:
+    """The legal chain nearest ``z`` ``(B, M, L)`` on the ``(B, L)`` valid steps: the rule of
+    ``SFMModel.sample_placement`` with no extra prices (choosing event ``e`` changes ``||R - z||^2``
+    by ``1 - 2 z[e]``)."""
+    return best_chain(1 - 2 * z, valid, flow.dictionary.integer_widths())
+
+
 @torch.no_grad()
 def recovered(flow: SFMModel, chains: Tensor, seed: int) -> float:
     """Share of ``chains`` that one endpoint estimate at ``t = RECOVERY_T`` decodes to exactly."""
@@ -124,7 +131,7 @@ def recovered(flow: SFMModel, chains: Tensor, seed: int) -> float:
         flow.flow_head(z_t, t, None, None, torch.full_like(t, float(c.length))), z_t, t
     )
     inside = torch.ones(len(chains), c.length, dtype=torch.bool)
-    decoded = best_chain(1 - 2 * r_hat, inside, flow.dictionary.integer_widths())
+    decoded = nearest_chain(flow, r_hat, inside)
     return float((decoded == chains).flatten(1).all(1).float().mean())
 
 
@@ -136,7 +143,7 @@ def sample_stats(flow: SFMModel, chains: Tensor, samples: int, seed: int) -> tup
     flow.eval()
     torch.manual_seed(seed)
     z1, inside = sample_flow(flow, flow.dictionary.num_atoms, None, samples, batch_size=1)
-    events = best_chain(1 - 2 * z1, inside[:, 0] > 0, flow.dictionary.integer_widths())
+    events = nearest_chain(flow, z1, inside[:, 0] > 0)
     known = {tuple(row.flatten().nonzero().flatten().tolist()) for row in chains}
     memorised = sum(tuple(row.flatten().nonzero().flatten().tolist()) in known for row in events)
     return memorised / samples, float(z1[events > 0.5].mean())

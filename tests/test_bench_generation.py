@@ -131,16 +131,7 @@ def test_b5_smoke_lasa_jsd_at_three_fractions(tmp_path):
 
 def test_b5_sfm_variants_build_the_options_they_name():
     b5 = script("bench_unconditional")
-    unset = dict(
-        num_atoms=None,
-        max_atom_len=None,
-        dim=None,
-        depth=None,
-        flow_draws=None,
-        time_shift=None,
-        self_condition=None,
-    )
-    sizes = Namespace(smoke=True, **unset)
+    sizes = Namespace(smoke=True, **dict.fromkeys(sys.modules["bench_args"].MODEL_ARGS))  # none given
     drawn = Namespace(**{**vars(sizes), "flow_draws": 3, "time_shift": 3.0, "self_condition": True})
     for method in (*b5.SFM_VARIANTS, "dense"):
         plain, given = (b5.build(method, 2, 20, "goal", a).config for a in (sizes, drawn))
