@@ -260,6 +260,43 @@ def chain_transitions(events: Tensor) -> Tensor:
     return counts.view(m, m).to(events.dtype)
 
 
+def chain_sequence(events: Tensor, slots: int) -> Tensor:
+    """The atoms of chains ``events`` ``(B, M, L)`` in onset order, ``(B, slots)`` long ids, padded
+    with ``M`` (no atom) after the last event: a chain written as the sequence of its atoms, which
+    with the atoms' widths says where every event starts (:func:`sequence_chain`)."""
+    b, m, _ = events.shape
+    ids = torch.full((b, slots), m, dtype=torch.long, device=events.device)
+    for i, row in enumerate(events):
+        atoms, onsets = torch.nonzero(row > 0.5, as_tuple=True)
+        if len(atoms) > slots:
+            raise ValueError(
+                f"chain {i} has {len(atoms)} events, more than the {slots} slots: pass more slots"
+            )
+        ids[i, : len(atoms)] = atoms[torch.argsort(onsets)]
+    return ids
+
+
+def sequence_chain(ids: Tensor, widths: Tensor, length: int) -> Tensor:
+    """Binary chains ``(B, M, L = length)`` of atom sequences ``ids`` ``(B, S)``: each event starts
+    where the one before it ends (step 0 for the first) until the timeline is covered; later ids,
+    and ids ``>= M`` (no atom), are ignored. Every sequence that covers the timeline is a legal chain
+    (:func:`best_chain`'s, the last event running past the end where it does); one that does not
+    covers the timeline only as far as its atoms reach (count them with ``events.sum((1, 2))``)."""
+    m = widths.shape[0]
+    w = widths.detach().round().long().clamp(min=1)
+    b, slots = ids.shape
+    events = torch.zeros(b, m, length, device=ids.device)
+    onset = torch.zeros(b, dtype=torch.long, device=ids.device)
+    rows = torch.arange(b, device=ids.device)
+    for s in range(slots):
+        atom = ids[:, s]
+        place = (atom < m) & (onset < length)
+        safe = atom.clamp(max=m - 1)
+        events[rows[place], safe[place], onset[place]] = 1.0
+        onset = onset + torch.where(place, w[safe], 0)
+    return events
+
+
 def bigram_costs(counts: Tensor, smoothing: float = 1.0) -> Tensor:
     """``(M, M)`` ``-log P(j' | j)`` in nats, ``P`` the bigram frequencies ``counts`` with ``smoothing``
     added to every pair (so a pair never seen costs much, not infinitely much): as

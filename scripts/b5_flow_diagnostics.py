@@ -52,10 +52,11 @@ from lerobot_sfm.dense import DenseVelocityNet
 from lerobot_sfm.flow import interpolate
 from lerobot_sfm.model import SFMModel, SFMModelConfig, sample_flow
 from lerobot_sfm.placement import best_chain
+from lerobot_sfm.sequence import ChainSequenceFlow, SequenceComposer, fit_chain_flow
 from lerobot_sfm.train import fit
 
 RECOVERY_T = 0.9
-VARIANTS = ("atoms", "steps")
+VARIANTS = ("atoms", "steps", "sequence")
 
 
 class StepTokens(nn.Module):
@@ -120,12 +121,17 @@ def nearest_chain(flow: SFMModel, z: Tensor, valid: Tensor) -> Tensor:
 
 
 @torch.no_grad()
-def recovered(flow: SFMModel, chains: Tensor, seed: int) -> float:
+def recovered(flow: SFMModel | SequenceComposer, chains: Tensor, seed: int) -> float:
     """Share of ``chains`` that one endpoint estimate at ``t = RECOVERY_T`` decodes to exactly."""
     flow.eval()
-    c = flow.config
-    z0 = c.sigma * torch.randn(chains.shape, generator=torch.Generator().manual_seed(seed))
+    gen = torch.Generator().manual_seed(seed)
     t = torch.full((len(chains),), RECOVERY_T)
+    if isinstance(flow, SequenceComposer):
+        seq = flow.flow
+        decoded = seq.decode(seq.logits(seq.noisy(seq.encode(chains), t, gen), t))
+        return float((decoded == chains).flatten(1).all(1).float().mean())
+    c = flow.config
+    z0 = c.sigma * torch.randn(chains.shape, generator=gen)
     z_t, _ = interpolate(z0, chains, t)
     r_hat = flow.flow_endpoint(
         flow.flow_head(z_t, t, None, None, torch.full_like(t, float(c.length))), z_t, t
@@ -136,17 +142,30 @@ def recovered(flow: SFMModel, chains: Tensor, seed: int) -> float:
 
 
 @torch.no_grad()
-def sample_stats(flow: SFMModel, chains: Tensor, samples: int, seed: int) -> tuple[float, float]:
+def sample_stats(
+    flow: SFMModel | SequenceComposer, chains: Tensor, samples: int, seed: int
+) -> tuple[float, float]:
     """Of ``samples`` full-length samples: the share whose chain equals one of ``chains``, and the
     mean of the flow's endpoint ``Z_1`` at the events of the chain decoded from it (1 where the
-    flow lands on a chain, lower the more the nearest chain is a guess)."""
+    flow lands on a chain, lower the more the nearest chain is a guess; for the sequence flow, its
+    endpoint's probability of each used slot's atom)."""
     flow.eval()
     torch.manual_seed(seed)
-    z1, inside = sample_flow(flow, flow.dictionary.num_atoms, None, samples, batch_size=1)
-    events = nearest_chain(flow, z1, inside[:, 0] > 0)
+    if isinstance(flow, SequenceComposer):
+        seq = flow.flow
+        logits = seq.sample_logits(samples)
+        events = seq.decode(logits)
+        # the endpoint's probability of each used slot's atom (the first events-many slots)
+        chosen = logits.softmax(1)[:, : seq.num_atoms].amax(1)
+        used = torch.arange(seq.slots)[None] < events.sum((1, 2))[:, None]
+        confidence = float(chosen[used].mean())
+    else:
+        z1, inside = sample_flow(flow, flow.dictionary.num_atoms, None, samples, batch_size=1)
+        events = nearest_chain(flow, z1, inside[:, 0] > 0)
+        confidence = float(z1[events > 0.5].mean())
     known = {tuple(row.flatten().nonzero().flatten().tolist()) for row in chains}
     memorised = sum(tuple(row.flatten().nonzero().flatten().tolist()) in known for row in events)
-    return memorised / samples, float(z1[events > 0.5].mean())
+    return memorised / samples, confidence
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -199,8 +218,13 @@ def main(argv: list[str] | None = None) -> dict:
         flow, train_s = model, None
         if name != "joint":
             torch.manual_seed(args.seed)  # the fresh network's initial weights
-            flow = fresh_flow(model, name)
-            train_s = train_flow(flow, chains, args.steps, args.batch_size, args.lr, args.seed)
+            if name == "sequence":
+                seq = ChainSequenceFlow.for_model(model)
+                train_s = fit_chain_flow(seq, chains, args.steps, args.batch_size, args.lr, args.seed)
+                flow = SequenceComposer(model, seq)
+            else:
+                flow = fresh_flow(model, name)
+                train_s = train_flow(flow, chains, args.steps, args.batch_size, args.lr, args.seed)
         mean, std, _ = score(flow.eval(), real, lengths, frame, counts, args)
         row = {
             "flow": name,

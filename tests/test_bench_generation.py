@@ -187,6 +187,16 @@ def test_b5_decode_continuity_and_sample_steps_add_rows_from_the_same_training(t
     assert prior["jsd"] != rows["sfm-tiling (goal)"]["jsd"], "the prior changes the generated chains"
     assert not any(name.startswith("dense") and "bigram" in name for name in priced), "tiling only"
 
+    sequenced = {r["method"]: r for r in b5.main([*argv, "--sequence-flow", "3", "5"])["results"]}
+    assert sequenced["sfm-tiling (goal)"]["jsd"] == rows["sfm-tiling (goal)"]["jsd"], (
+        "the plain row as before"
+    )
+    for steps in (3, 5):
+        row = sequenced[f"sfm-tiling (goal), sequence flow ({steps} training steps)"]
+        assert row["train_s"] > sequenced["sfm-tiling (goal)"]["train_s"], "the second stage's time added"
+        assert all(0 <= v <= math.log(2) for v in row["jsd"].values())
+    assert not any(name.startswith("dense") and "sequence" in name for name in sequenced), "tiling only"
+
     conditioned = b5.main([*argv, "--self-condition"])
     for name, config in conditioned["protocol"]["models"].items():
         assert config["self_condition"], f"--self-condition reaches {name}"
@@ -284,7 +294,7 @@ def test_b5_saved_model_reloads_and_the_flow_diagnostics_score_it_as_the_b5_scri
 
     diag = script("b5_flow_diagnostics").main([str(saved), "--out", str(tmp_path / "diag"), "--smoke"])
     rows = {r["flow"]: r for r in diag["rows"]}
-    assert set(rows) == {"joint", "atoms", "steps"}
+    assert set(rows) == {"joint", "atoms", "steps", "sequence"}
     sfm = next(r for r in bench["results"] if r["method"] == "sfm-tiling-endpoint (goal)")
     assert rows["joint"]["jsd"] == sfm["jsd"], "the saved model, scored as the B5 script scored it"
     for r in rows.values():

@@ -10,11 +10,14 @@ from lerobot_sfm.model import SFMModel, SFMModelConfig, medoid, sample_flow
 from lerobot_sfm.placement import (
     best_chain,
     bigram_costs,
+    chain_sequence,
     chain_transitions,
     continuity_costs,
     event_ends,
+    sequence_chain,
     tile,
 )
+from lerobot_sfm.sequence import ChainSequenceFlow, SequenceComposer, fit_chain_flow
 
 
 def small_model(**kw) -> SFMModel:
@@ -875,3 +878,96 @@ def test_a_transition_price_steers_the_sampled_chain_away_from_a_pair():
     torch.testing.assert_close(
         model.sample_placement(cond, 1, noise=noise, transition=torch.zeros(8, 8)), free
     )
+
+
+# ------------------------------------------------------- chains as atom sequences, and the flow on them
+def tiling_model(length=24) -> SFMModel:
+    torch.manual_seed(0)
+    config = SFMModelConfig(
+        channels=2,
+        length=length,
+        num_atoms=6,
+        max_atom_len=6,
+        cond_dim=0,
+        dim=32,
+        depth=1,
+        heads=2,
+        placement="tiling",
+        sample_steps=4,
+    )
+    model = SFMModel(config)
+    x = torch.randn(8, 2, length, generator=torch.Generator().manual_seed(1)).cumsum(-1) * 0.3
+    model.dictionary.init_from_segments(x)
+    return model.eval()
+
+
+def test_a_chain_and_its_atom_sequence_round_trip_and_any_sequence_is_a_legal_chain():
+    widths = torch.tensor([3.0, 5.0, 2.0, 4.0])
+    cost = torch.randn(5, 4, 20, generator=torch.Generator().manual_seed(0))
+    chains = best_chain(cost, torch.ones(5, 20, dtype=torch.bool), widths)
+    slots = 10  # ceil(20 / shortest width 2)
+    ids = chain_sequence(chains, slots)
+    assert ids.shape == (5, slots) and (ids[:, 0] < 4).all()
+    assert ((ids == 4).long().diff(dim=1) >= 0).all(), "'none' (= M) only after the last event"
+    torch.testing.assert_close(sequence_chain(ids, widths, 20), chains)
+
+    anything = torch.randint(4, (50, slots), generator=torch.Generator().manual_seed(1))
+    assert_legal_chains(sequence_chain(anything, widths, 20), widths, [20] * 50)
+    # ids past the covered timeline and "none" ids are ignored
+    longer = torch.cat([ids.clamp(max=3), torch.zeros(5, 3, dtype=torch.long)], dim=1)
+    covered = sequence_chain(longer, widths, 20)
+    assert_legal_chains(covered, widths, [20] * 5)
+    torch.testing.assert_close(sequence_chain(torch.full((2, slots), 4), widths, 20), torch.zeros(2, 4, 20))
+    with pytest.raises(ValueError, match="more than the 2 slots: pass more slots"):
+        chain_sequence(chains, 2)
+
+
+def test_the_sequence_flow_learns_its_chains_and_every_sample_is_a_legal_chain():
+    model = tiling_model()
+    widths = model.dictionary.integer_widths()
+    torch.manual_seed(2)
+    flow = ChainSequenceFlow.for_model(model)
+    assert flow.slots == -(-24 // int(widths.round().min()))
+    chains = best_chain(
+        torch.randn(4, 6, 24, generator=torch.Generator().manual_seed(3)),
+        torch.ones(4, 24, dtype=torch.bool),
+        widths,
+    )
+    ids = flow.encode(chains)
+    t = torch.full((4,), 0.9)
+
+    @torch.no_grad()
+    def late_logits():  # an endpoint estimate late on the path, from the same noise each time
+        return flow.logits(flow.noisy(ids, t, torch.Generator().manual_seed(5)), t)
+
+    before = float(torch.nn.functional.cross_entropy(late_logits(), ids))
+    assert fit_chain_flow(flow, chains, steps=150, batch_size=8, lr=3e-3, seed=0) > 0
+    flow.eval()
+    after = float(torch.nn.functional.cross_entropy(late_logits(), ids))
+    assert after < 0.1 * before, f"cross-entropy at t = 0.9: {before:.3f} -> {after:.3f}"
+    torch.testing.assert_close(flow.decode(late_logits()), chains, msg="the clean chains read back")
+
+    torch.manual_seed(6)
+    samples = flow.sample(20)
+    assert_legal_chains(samples, widths, [24] * 20)
+    torch.manual_seed(6)
+    torch.testing.assert_close(flow.sample(20), samples, msg="seeded sampling repeats")
+
+    composer = SequenceComposer(model, flow)
+    torch.manual_seed(6)
+    x = composer.generate(None, 20, batch_size=1)
+    assert x.shape == (1, 20, 2, 24)
+    torch.testing.assert_close(x[0], model.decode(samples), msg="the dictionary composes the sampled chains")
+    with pytest.raises(ValueError, match="unconditional: pass cond=None"):
+        composer.generate(torch.zeros(1, 4))
+
+
+def test_the_sequence_flow_refuses_chains_of_another_shape_and_bad_settings():
+    model = tiling_model()
+    flow = ChainSequenceFlow.for_model(model)
+    with pytest.raises(ValueError, match=r"chains must be \(B, M, L\) = \(B, 6, 24\)"):
+        flow.encode(torch.zeros(2, 5, 24))
+    with pytest.raises(ValueError, match="sigma must be > 0 and sample_steps >= 1"):
+        ChainSequenceFlow(torch.ones(3), 10, sample_steps=0)
+    with pytest.raises(ValueError, match="temperature must be >= 0"):
+        flow.sample(2, temperature=-1)
