@@ -50,7 +50,7 @@ def _plot(args: argparse.Namespace) -> int:
     if source.is_file():  # a benchmark's --save-forecasts file: forecasts or real vs generated
         saved = viz.load_saved(source)
         out = args.out or ("generated.png" if saved["kind"] == "generation" else "forecasts.png")
-        path = viz.plot_saved(saved, out, max_panels=args.panels)
+        path = viz.plot_saved(saved, out, max_panels=args.panels, methods=args.methods, labels=args.labels)
     else:
         lib = load_library(_library_source(args.source))
         path = viz.plot_library(
@@ -88,6 +88,12 @@ def main(argv: list[str] | None = None) -> int:
         help="PNG to write (default: library.png, forecasts.png or generated.png in the current folder)",
     )
     plot.add_argument("--panels", type=int, default=6, help="windows drawn from a forecasts file")
+    plot.add_argument(
+        "--methods",
+        nargs="+",
+        help="saved forecasts: which methods' sets to draw, in this order (default: all)",
+    )
+    plot.add_argument("--labels", nargs="+", help="saved forecasts: a name for each set drawn, in order")
     plot.set_defaults(func=_plot)
     args = parser.parse_args(argv)
     try:

@@ -392,18 +392,35 @@ def load_saved(path: str | Path) -> dict:
         ) from err
 
 
-def plot_saved(source: str | Path | dict, path: str | Path, max_panels: int = 6) -> Path:
+def plot_saved(
+    source: str | Path | dict,
+    path: str | Path,
+    max_panels: int = 6,
+    methods: list[str] | None = None,
+    labels: list[str] | None = None,
+) -> Path:
     """Draw a file of :func:`save_forecasts` (forecasts picture) or :func:`save_generation` (real vs
-    generated); ``source`` is the file or what :func:`load_saved` returned for it."""
+    generated); ``source`` is the file or what :func:`load_saved` returned for it. ``methods`` picks
+    which of the saved sets to draw, in that order (default: all), ``labels`` renames them."""
     saved = source if isinstance(source, dict) else load_saved(source)
     title = saved["info"].get("title")
+    sets = saved["generated" if saved["kind"] == "generation" else "predictions"]
+    if methods:
+        unknown = [m for m in methods if m not in sets]
+        if unknown:
+            raise ValueError(f"{unknown} are not in this file; it holds {list(sets)}")
+        sets = {m: sets[m] for m in methods}
+    if labels:
+        if len(labels) != len(sets):
+            raise ValueError(
+                f"{len(labels)} labels for {len(sets)} sets {list(sets)}: give one label per set"
+            )
+        sets = dict(zip(labels, sets.values(), strict=True))
     if saved["kind"] == "generation":
-        return plot_generated(
-            saved["real"], saved["generated"], path, title=title or "real and generated trajectories"
-        )
+        return plot_generated(saved["real"], sets, path, title=title or "real and generated trajectories")
     observed = saved["observed"]
     pick = torch.linspace(0, len(observed) - 1, min(max_panels, len(observed))).long()
-    predictions = {m: p[pick] for m, p in saved["predictions"].items()}
+    predictions = {m: p[pick] for m, p in sets.items()}
     return plot_forecasts(
         observed[pick],
         saved["future"][pick],

@@ -259,6 +259,13 @@ def test_sfm_plot_library_checkpoint_and_forecasts(tmp_path, capsys):
     )
     assert sfm(["plot", str(npz), "--out", str(tmp_path / "f.png")]) == 0
     assert (tmp_path / "f.png").read_bytes()[:8] == PNG
+    # some of the saved sets, renamed; a name the file does not hold says which it does
+    one = ["plot", str(npz), "--out", str(tmp_path / "one.png"), "--methods", "sfm", "--labels", "ours"]
+    assert sfm(one) == 0 and (tmp_path / "one.png").read_bytes()[:8] == PNG
+    assert sfm(["plot", str(npz), "--methods", "dense"]) == 2
+    assert "['dense'] are not in this file; it holds ['cv', 'sfm']" in capsys.readouterr().err
+    assert sfm([*one[:-1], "a", "b"]) == 2
+    assert "2 labels for 1 sets" in capsys.readouterr().err
     # not a forecasts file: a clear error, no traceback
     (tmp_path / "junk.npz").write_bytes(b"not a zip")
     assert sfm(["plot", str(tmp_path / "junk.npz")]) == 2
