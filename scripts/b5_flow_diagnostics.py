@@ -13,16 +13,19 @@ row per flow:
 
 - ``joint``: the model's own flow, trained jointly with the dictionary (whose chains moved as the
   atoms did);
-- ``atoms`` / ``steps``: a fresh flow trained alone on the fixed chains for ``--steps`` steps (the
-  model's batch size, learning rate and cosine decay, ``lerobot_sfm.train.fit``), its loss the
-  model's flow-matching term: ``atoms`` is the model's own network (one token per atom), ``steps`` one
-  token per time step reading the ``M`` onset channels (the dense ablation's network,
-  ``DenseVelocityNet``, on placements).
+- ``atoms`` / ``steps`` / ``sequence``: a fresh flow trained alone on the fixed chains for ``--steps`` steps (the
+  model's batch size, learning rate and cosine decay, ``lerobot_sfm.train.fit``): ``atoms`` is the
+  model's own network (one token per atom), ``steps`` one token per time step reading the ``M``
+  onset channels (the dense ablation's network, ``DenseVelocityNet``, on placements), both with
+  the model's flow-matching loss; ``sequence`` is :class:`lerobot_sfm.sequence.ChainSequenceFlow`,
+  one token per atom of the chain's atom sequence, where every point decodes to a legal chain.
 
 For each: ``recovered``, the share of training chains that one endpoint estimate from ``Z_t`` at
 ``t = 0.9`` (noise std 0.1 against onsets of 0.9) decodes to exactly (nearest legal chain); of its
 samples, the share that equal a training chain and the mean of ``Z_1`` at the events of the chain
-decoded from it (1: the flow lands on a chain); and B5's JSD at 5, 10 and 20 % (the B5 script's
+decoded from it (1: the flow lands on a chain; for ``sequence``, its endpoint's probability of each
+slot's atom) and how many atoms of its chain's atom sequence differ from the nearest training
+chain's (0: a training chain); and B5's JSD at 5, 10 and 20 % (the B5 script's
 ``score``: the same lengths and seeds as its rows; its ``reconstructions`` row is what a flow that
 reproduced the chains would reach). Writes ``results.json`` and ``results.md``.
 """
@@ -51,7 +54,7 @@ from torch import Tensor, nn
 from lerobot_sfm.dense import DenseVelocityNet
 from lerobot_sfm.flow import interpolate
 from lerobot_sfm.model import SFMModel, SFMModelConfig, sample_flow
-from lerobot_sfm.placement import best_chain
+from lerobot_sfm.placement import best_chain, chain_sequence
 from lerobot_sfm.sequence import ChainSequenceFlow, SequenceComposer, fit_chain_flow
 from lerobot_sfm.train import fit
 
@@ -144,7 +147,7 @@ def recovered(flow: SFMModel | SequenceComposer, chains: Tensor, seed: int) -> f
 @torch.no_grad()
 def sample_stats(
     flow: SFMModel | SequenceComposer, chains: Tensor, samples: int, seed: int
-) -> tuple[float, float]:
+) -> tuple[float, float, float]:
     """Of ``samples`` full-length samples: the share whose chain equals one of ``chains``, and the
     mean of the flow's endpoint ``Z_1`` at the events of the chain decoded from it (1 where the
     flow lands on a chain, lower the more the nearest chain is a guess; for the sequence flow, its
@@ -165,7 +168,17 @@ def sample_stats(
         confidence = float(z1[events > 0.5].mean())
     known = {tuple(row.flatten().nonzero().flatten().tolist()) for row in chains}
     memorised = sum(tuple(row.flatten().nonzero().flatten().tolist()) in known for row in events)
-    return memorised / samples, confidence
+    # how far the new chains are from the data's: the atoms (slots of the chain's atom sequence)
+    # in which each sample differs from its nearest training chain
+    slots = -(-chains.shape[-1] // int(flow_widths(flow).min()))
+    seen, drawn = chain_sequence(chains, slots), chain_sequence(events, slots)
+    nearest = (drawn[:, None] != seen[None]).sum(-1).amin(1).float().mean()
+    return memorised / samples, confidence, float(nearest)
+
+
+def flow_widths(flow: SFMModel | SequenceComposer) -> Tensor:
+    model = flow.model if isinstance(flow, SequenceComposer) else flow
+    return model.dictionary.integer_widths().detach().round().clamp(min=1)
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -231,25 +244,29 @@ def main(argv: list[str] | None = None) -> dict:
             "recovered": recovered(flow, chains, args.seed),
             "memorised": None,
             "z1_on_chain": None,
+            "atoms_from_nearest": None,
             "jsd": mean,
             "jsd_std": std,
             "train_s": train_s,
         }
-        row["memorised"], row["z1_on_chain"] = sample_stats(flow, chains, 2 * len(real), args.seed)
+        row["memorised"], row["z1_on_chain"], row["atoms_from_nearest"] = sample_stats(
+            flow, chains, 2 * len(real), args.seed
+        )
         rows.append(row)
         print(json.dumps(row), flush=True)
 
     lines = [
-        f"| flow | recovered at t = {RECOVERY_T} | samples equal to a training chain | Z_1 at the chain's events | "
+        f"| flow | recovered at t = {RECOVERY_T} | samples equal to a training chain | Z_1 at the chain's events | atoms from the nearest training chain | "
         + " | ".join(f"JSD @ {f:.0%} (n={n})" for f, n in zip(FRACTIONS, counts, strict=True))
         + " | train s |",
-        "|" + "---|" * (len(FRACTIONS) + 5),
+        "|" + "---|" * (len(FRACTIONS) + 6),
     ]
     for r in rows:
         cells = " | ".join(f"{r['jsd'][str(f)]:.4f} ± {r['jsd_std'][str(f)]:.4f}" for f in FRACTIONS)
         t = "-" if r["train_s"] is None else f"{r['train_s']:.0f}"
         lines.append(
-            f"| {r['flow']} | {r['recovered']:.2f} | {r['memorised']:.2f} | {r['z1_on_chain']:.2f} | {cells} | {t} |"
+            f"| {r['flow']} | {r['recovered']:.2f} | {r['memorised']:.2f} | {r['z1_on_chain']:.2f} | "
+            f"{r['atoms_from_nearest']:.1f} | {cells} | {t} |"
         )
     md = "\n".join(lines)
     if args.smoke:

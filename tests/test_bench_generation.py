@@ -306,6 +306,7 @@ def test_b5_saved_model_reloads_and_the_flow_diagnostics_score_it_as_the_b5_scri
     assert rows["joint"]["jsd"] == sfm["jsd"], "the saved model, scored as the B5 script scored it"
     for r in rows.values():
         assert 0 <= r["recovered"] <= 1 and 0 <= r["memorised"] <= 1 and math.isfinite(r["z1_on_chain"])
+        assert r["atoms_from_nearest"] >= (1 if r["memorised"] == 0 else 0), "a new chain differs somewhere"
     assert rows["atoms"]["train_s"] > 0 and rows["joint"]["train_s"] is None
     assert (tmp_path / "diag" / "results.md").read_text().startswith("| flow |")
 
