@@ -151,7 +151,8 @@ def sample_stats(
     """Of ``samples`` full-length samples: the share whose chain equals one of ``chains``, and the
     mean of the flow's endpoint ``Z_1`` at the events of the chain decoded from it (1 where the
     flow lands on a chain, lower the more the nearest chain is a guess; for the sequence flow, its
-    endpoint's probability of each used slot's atom)."""
+    endpoint's probability of each used slot's atom); and the mean number of atoms in which a
+    sample's chain differs from the nearest of ``chains`` (slot by slot of their atom sequences)."""
     flow.eval()
     torch.manual_seed(seed)
     if isinstance(flow, SequenceComposer):
@@ -177,6 +178,7 @@ def sample_stats(
 
 
 def flow_widths(flow: SFMModel | SequenceComposer) -> Tensor:
+    """The integer widths of the atoms a flow's chains are made of."""
     model = flow.model if isinstance(flow, SequenceComposer) else flow
     return model.dictionary.integer_widths().detach().round().clamp(min=1)
 
