@@ -158,8 +158,9 @@ class SequenceComposer(nn.Module):
         temperature: float = 1.0,
         steps: int | None = None,
     ) -> Tensor:
-        """Trajectories ``(B, num_samples, C, L)`` in the model's frame; every chain covers the
-        whole timeline, so ``valid_len`` only says where the caller crops."""
+        """Trajectories ``(B, num_samples, C, L)`` in the model's frame. Every chain covers the
+        whole timeline and the flow does not read a length, so ``valid_len`` (accepted for
+        :meth:`SFMModel.generate`'s call) changes nothing: fit the flow on chains of one length."""
         if cond is not None:
             raise ValueError("the sequence flow is unconditional: pass cond=None")
         b = batch_size or 1

@@ -493,6 +493,12 @@ def main(argv: list[str] | None = None) -> dict:
     x, valid = pad(real)
     length = x.shape[-1]
     lengths = valid.sum(-1)
+    if args.sequence_flow is not None and int(lengths.min()) != length:
+        raise SystemExit(
+            f"--sequence-flow: these trajectories are {int(lengths.min())}-{length} steps long, and the sequence "
+            "flow neither reads nor generates a length (its chains cover the whole timeline, cropped to the "
+            "drawn length afterwards): use it on trajectories of one length (LASA's are all 100 steps)"
+        )
     frames = {name: Frame(name, x, valid) for name in args.frames}
     n_real = len(real)
     counts = [max(1, round(f * n_real)) for f in FRACTIONS]

@@ -272,6 +272,14 @@ def test_sfm_plot_library_checkpoint_and_forecasts(tmp_path, capsys):
     assert "--save-forecasts" in capsys.readouterr().err
 
 
+def test_b5_refuses_the_sequence_flow_on_trajectories_of_different_lengths(pusht_dataset, tmp_path):
+    b5 = script("bench_unconditional")
+    argv = ["--dataset", "pusht", "--root", str(pusht_dataset), "--smoke", "--out", str(tmp_path / "b5")]
+    with pytest.raises(SystemExit, match="use it on trajectories of one length"):
+        b5.main([*argv, "--methods", "sfm-tiling", "--frames", "goal", "--sequence-flow"])
+    assert not (tmp_path / "b5").exists(), "refused before any training"
+
+
 def test_b5_refuses_an_ema_decay_outside_zero_to_one(tmp_path, capsys):
     b5 = script("bench_unconditional")
     with pytest.raises(SystemExit):
