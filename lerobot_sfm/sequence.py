@@ -28,7 +28,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .dense import DenseVelocityNet
-from .flow import interpolate
+from .flow import integrate, interpolate
 from .placement import chain_sequence, sequence_chain
 from .train import fit
 
@@ -93,28 +93,33 @@ class ChainSequenceFlow(nn.Module):
         z_t = self.noisy(ids, t, generator)
         return F.cross_entropy(self.logits(z_t, t), ids, reduction="none").mean(-1)
 
-    def decode(self, logits: Tensor) -> Tensor:
-        """The legal chains ``(B, M, L)`` of each slot's most likely atom ("none" excluded)."""
-        return sequence_chain(logits[:, : self.num_atoms].argmax(1), self.widths, self.length)
+    def decode(self, scores: Tensor) -> Tensor:
+        """The legal chains ``(B, M, L)`` of each slot's highest-scoring atom ("none" excluded);
+        ``scores`` ``(B, M + 1, S)`` are logits or the flow's sampled points."""
+        return sequence_chain(scores[:, : self.num_atoms].argmax(1), self.widths, self.length)
 
     @torch.no_grad()
-    def sample_logits(self, n: int, temperature: float = 1.0, steps: int | None = None) -> Tensor:
-        """The last Euler step's logits ``(n, M + 1, S)`` of ``n`` samples (``temperature``: the
-        source noise's std in units of ``sigma``)."""
+    def sample_points(self, n: int, temperature: float = 1.0, steps: int | None = None) -> Tensor:
+        """``Z_1`` ``(n, M + 1, S)`` of ``n`` samples (``temperature``: the source noise's std in
+        units of ``sigma``). The last Euler step lands on the endpoint it heads for, so ``Z_1`` is
+        each slot's softmax scaled to +-1: ``(Z_1 + 1) / 2`` are the atoms' probabilities."""
         if temperature < 0:
             raise ValueError(f"temperature must be >= 0, got {temperature}")
-        device = self.widths.device
-        z = temperature * self.sigma * torch.randn(n, self.num_atoms + 1, self.slots, device=device)
-        times = torch.linspace(0, 1, (steps or self.sample_steps) + 1).tolist()
-        for now, later in zip(times[:-1], times[1:], strict=True):
-            logits = self.logits(z, torch.full((n,), now, device=device))
-            x_hat = 2 * logits.softmax(1) - 1
-            z = z + (later - now) * (x_hat - z) / (1 - now)
-        return logits
+        z0 = (
+            temperature
+            * self.sigma
+            * torch.randn(n, self.num_atoms + 1, self.slots, device=self.widths.device)
+        )
+
+        def velocity(z: Tensor, t: Tensor) -> Tensor:
+            x_hat = 2 * self.logits(z, t).softmax(1) - 1
+            return (x_hat - z) / (1 - t).view(-1, 1, 1)  # t < 1 at every Euler step
+
+        return integrate(velocity, z0, steps or self.sample_steps)
 
     def sample(self, n: int, temperature: float = 1.0, steps: int | None = None) -> Tensor:
         """``n`` sampled legal chains ``(n, M, L)``."""
-        return self.decode(self.sample_logits(n, temperature, steps))
+        return self.decode(self.sample_points(n, temperature, steps))
 
 
 def fit_chain_flow(

@@ -157,10 +157,10 @@ def sample_stats(
     torch.manual_seed(seed)
     if isinstance(flow, SequenceComposer):
         seq = flow.flow
-        logits = seq.sample_logits(samples)
-        events = seq.decode(logits)
+        z1 = seq.sample_points(samples)
+        events = seq.decode(z1)
         # the endpoint's probability of each used slot's atom (the first events-many slots)
-        chosen = logits.softmax(1)[:, : seq.num_atoms].amax(1)
+        chosen = ((z1[:, : seq.num_atoms] + 1) / 2).amax(1)
         used = torch.arange(seq.slots)[None] < events.sum((1, 2))[:, None]
         confidence = float(chosen[used].mean())
     else:
