@@ -276,6 +276,12 @@ def chain_sequence(events: Tensor, slots: int) -> Tensor:
     return ids
 
 
+def sequence_slots(widths: Tensor, length: int) -> int:
+    """How many atoms a chain over ``length`` steps can hold at most: ``ceil(L / shortest width)``,
+    the slots an atom sequence needs so that any sequence reaches the end (:func:`sequence_chain`)."""
+    return -(-length // int(widths.detach().round().clamp(min=1).min()))
+
+
 def sequence_chain(ids: Tensor, widths: Tensor, length: int) -> Tensor:
     """Binary chains ``(B, M, L = length)`` of atom sequences ``ids`` ``(B, S)``: each event starts
     where the one before it ends (step 0 for the first) until the timeline is covered; later ids,

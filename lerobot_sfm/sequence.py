@@ -29,7 +29,7 @@ from torch import Tensor, nn
 
 from .dense import DenseVelocityNet
 from .flow import integrate, interpolate
-from .placement import chain_sequence, sequence_chain
+from .placement import chain_sequence, sequence_chain, sequence_slots
 from .train import fit
 
 
@@ -53,7 +53,7 @@ class ChainSequenceFlow(nn.Module):
         self.register_buffer("widths", w)
         self.num_atoms, self.length = len(w), length
         self.sigma, self.sample_steps = sigma, sample_steps
-        self.slots = -(-length // int(w.min()))  # enough of the shortest atom to reach the end
+        self.slots = sequence_slots(w, length)
         self.net = DenseVelocityNet(self.slots, self.num_atoms + 1, dim, depth, heads)
 
     @classmethod

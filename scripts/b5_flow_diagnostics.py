@@ -54,7 +54,7 @@ from torch import Tensor, nn
 from lerobot_sfm.dense import DenseVelocityNet
 from lerobot_sfm.flow import interpolate
 from lerobot_sfm.model import SFMModel, SFMModelConfig, sample_flow
-from lerobot_sfm.placement import best_chain, chain_sequence
+from lerobot_sfm.placement import best_chain, chain_sequence, sequence_slots
 from lerobot_sfm.sequence import ChainSequenceFlow, SequenceComposer, fit_chain_flow
 from lerobot_sfm.train import fit
 
@@ -171,16 +171,11 @@ def sample_stats(
     memorised = sum(tuple(row.flatten().nonzero().flatten().tolist()) in known for row in events)
     # how far the new chains are from the data's: the atoms (slots of the chain's atom sequence)
     # in which each sample differs from its nearest training chain
-    slots = -(-chains.shape[-1] // int(flow_widths(flow).min()))
+    model = flow.model if isinstance(flow, SequenceComposer) else flow
+    slots = sequence_slots(model.dictionary.integer_widths(), chains.shape[-1])
     seen, drawn = chain_sequence(chains, slots), chain_sequence(events, slots)
     nearest = (drawn[:, None] != seen[None]).sum(-1).amin(1).float().mean()
     return memorised / samples, confidence, float(nearest)
-
-
-def flow_widths(flow: SFMModel | SequenceComposer) -> Tensor:
-    """The integer widths of the atoms a flow's chains are made of."""
-    model = flow.model if isinstance(flow, SequenceComposer) else flow
-    return model.dictionary.integer_widths().detach().round().clamp(min=1)
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -241,19 +236,18 @@ def main(argv: list[str] | None = None) -> dict:
                 flow = fresh_flow(model, name)
                 train_s = train_flow(flow, chains, args.steps, args.batch_size, args.lr, args.seed)
         mean, std, _ = score(flow.eval(), real, lengths, frame, counts, args)
+        found = recovered(flow, chains, args.seed)
+        memorised, z1_on_chain, atoms_from_nearest = sample_stats(flow, chains, 2 * len(real), args.seed)
         row = {
             "flow": name,
-            "recovered": recovered(flow, chains, args.seed),
-            "memorised": None,
-            "z1_on_chain": None,
-            "atoms_from_nearest": None,
+            "recovered": found,
+            "memorised": memorised,
+            "z1_on_chain": z1_on_chain,
+            "atoms_from_nearest": atoms_from_nearest,
             "jsd": mean,
             "jsd_std": std,
             "train_s": train_s,
         }
-        row["memorised"], row["z1_on_chain"], row["atoms_from_nearest"] = sample_stats(
-            flow, chains, 2 * len(real), args.seed
-        )
         rows.append(row)
         print(json.dumps(row), flush=True)
 

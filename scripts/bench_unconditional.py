@@ -292,22 +292,19 @@ def load_model(path: Path) -> tuple[SFMModel | DenseFlowModel, dict]:
 
 
 @torch.no_grad()
-def training_bigram(model: SFMModel, y: Tensor, valid: Tensor) -> Tensor:
-    """``(M, M)`` ``-log P(next atom | atom)`` over the tiling's chains of the training trajectories
-    ``y`` (model frame): which atoms follow which in the data's own accounts."""
+def training_chains(model: SFMModel, y: Tensor, valid: Tensor) -> Tensor:
+    """The tiling's chains ``(N, M, L)`` of the training trajectories ``y`` (model frame) under the
+    final dictionary: the data's own accounts, which the bigram prior and the sequence flow read."""
     model.eval()
-    return bigram_costs(chain_transitions(model.infer_placement(y, valid, sample=False)))
+    return model.infer_placement(y, valid, sample=False)
 
 
 def fit_sequence_flow(
-    model: SFMModel, y: Tensor, valid: Tensor, steps: int, args, progress: bool
+    model: SFMModel, chains: Tensor, steps: int, args, progress: bool
 ) -> tuple[SequenceComposer, float]:
     """A second stage for a tiling model: a :class:`lerobot_sfm.sequence.ChainSequenceFlow` fitted
-    for ``steps`` steps on the tiling's chains of the training trajectories ``y`` (model frame) under
-    the final, frozen dictionary, with the run's batch, learning rate and seed; and its seconds."""
-    model.eval()
-    with torch.no_grad():
-        chains = model.infer_placement(y, valid, sample=False)
+    for ``steps`` steps on the training ``chains`` (:func:`training_chains`) with the dictionary
+    frozen, with the run's batch, learning rate and seed; and its seconds."""
     torch.manual_seed(args.seed)  # the network's initial weights
     flow = ChainSequenceFlow.for_model(model)
     seconds = fit_chain_flow(flow, chains, steps, args.batch_size, args.lr, args.seed, progress)
@@ -542,15 +539,16 @@ def main(argv: list[str] | None = None) -> dict:
             for p in priors
             for e in each_step
         ]
-        bigram = training_bigram(model, frame.to_model(x, valid), valid) if any(priors) else None
-        samplers = [(name, model, train_s)]  # (row name, what generates, seconds it took to train)
         sequence_steps = (
             [] if not tiling or args.sequence_flow is None else args.sequence_flow or [args.steps]
         )
+        chains = (
+            training_chains(model, frame.to_model(x, valid), valid) if any(priors) or sequence_steps else None
+        )
+        bigram = bigram_costs(chain_transitions(chains)) if any(priors) else None
+        samplers = [(name, model, train_s)]  # (row name, what generates, seconds it took to train)
         for steps in sequence_steps:
-            composer, sequence_s = fit_sequence_flow(
-                model, frame.to_model(x, valid), valid, steps, args, progress
-            )
+            composer, sequence_s = fit_sequence_flow(model, chains, steps, args, progress)
             samplers.append(
                 (f"{name}, sequence flow ({steps} training steps)", composer, train_s + sequence_s)
             )

@@ -15,6 +15,7 @@ from lerobot_sfm.placement import (
     continuity_costs,
     event_ends,
     sequence_chain,
+    sequence_slots,
     tile,
 )
 from lerobot_sfm.sequence import ChainSequenceFlow, SequenceComposer, fit_chain_flow
@@ -905,7 +906,8 @@ def test_a_chain_and_its_atom_sequence_round_trip_and_any_sequence_is_a_legal_ch
     widths = torch.tensor([3.0, 5.0, 2.0, 4.0])
     cost = torch.randn(5, 4, 20, generator=torch.Generator().manual_seed(0))
     chains = best_chain(cost, torch.ones(5, 20, dtype=torch.bool), widths)
-    slots = 10  # ceil(20 / shortest width 2)
+    slots = sequence_slots(widths, 20)
+    assert slots == 10 and sequence_slots(torch.tensor([3.0, 7.0]), 20) == 7  # ceil(20 / shortest width)
     ids = chain_sequence(chains, slots)
     assert ids.shape == (5, slots) and (ids[:, 0] < 4).all()
     assert ((ids == 4).long().diff(dim=1) >= 0).all(), "'none' (= M) only after the last event"
