@@ -22,7 +22,7 @@ import torch
 from torch import Tensor, nn
 
 from .flow import (
-    ConditionedTransformer,
+    DenseVelocityNet,
     check_time_shift,
     endpoint,
     interpolate,
@@ -30,7 +30,6 @@ from .flow import (
     repeat_draws,
     self_conditioning_input,
     shift_time,
-    sinusoidal,
 )
 from .model import check_batch, check_flow_draws, context_encoder, sample_flow
 
@@ -94,54 +93,6 @@ class DenseFlowConfig:
 
     def to_dict(self) -> dict:
         return asdict(self)
-
-
-class DenseVelocityNet(ConditionedTransformer):
-    """``v_theta(Z_t, t, h)``: ``(B, C, L)`` noisy coordinates to ``(B, C, L)`` velocities.
-
-    Mirrors :class:`lerobot_sfm.flow.VelocityNet` with time steps for tokens: the per-atom duration
-    and shape embeddings become a per-step position embedding (fixed sinusoid, learned projection).
-    """
-
-    def __init__(
-        self,
-        length: int,
-        channels: int,
-        dim: int = 128,
-        depth: int = 3,
-        heads: int = 4,
-        cond_dim: int = 0,
-        self_condition: bool = False,
-    ) -> None:
-        super().__init__()
-        self.length, self.dim = length, dim
-        self.step_in = nn.Linear(channels, dim)
-        self.register_buffer(
-            "positions",
-            sinusoidal(torch.arange(length, dtype=torch.float32), dim, 2 * length),
-            persistent=False,
-        )
-        self.position = nn.Linear(dim, dim)
-        self.add_conditioned_layers(dim, depth, heads, cond_dim, out_features=channels)
-        if self_condition:  # registered last: without it a seed gives the same weights as before
-            self.add_self_condition(channels)
-
-    def forward(
-        self,
-        z_t: Tensor,
-        t: Tensor,
-        context: Tensor | None = None,
-        drop: Tensor | None = None,
-        valid_len: Tensor | None = None,
-        previous: Tensor | None = None,
-    ) -> Tensor:
-        b = z_t.shape[0]
-        if valid_len is None:
-            valid_len = torch.full((b,), float(self.length), device=z_t.device)
-        tokens = self.step_in(z_t.transpose(1, 2)) + self.position(self.positions)[None]
-        tokens = self.embed_previous(tokens, None if previous is None else previous.transpose(1, 2))
-        time = self.time(sinusoidal(t * 1000, self.dim))
-        return self.head(self.features(tokens, time, context, drop, valid_len)).transpose(1, 2)
 
 
 def timeline_length(valid: Tensor) -> Tensor:

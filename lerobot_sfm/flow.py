@@ -294,6 +294,59 @@ class VelocityNet(ConditionedTransformer):
 VelocityFn = Callable[[Tensor, Tensor], Tensor]
 
 
+class DenseVelocityNet(ConditionedTransformer):
+    """``v_theta(Z_t, t, h)``: ``(B, C, L)`` noisy coordinates to ``(B, C, L)`` outputs, one token a step.
+
+    Mirrors :class:`VelocityNet` with time steps for tokens: the per-atom duration and shape
+    embeddings become a per-step position embedding (fixed sinusoid, learned projection). The dense
+    ablation's network (coordinates), and the sequence flows' (one-hot atom ids per slot, giving
+    their logits: :class:`lerobot_sfm.sequence.ChainSequenceFlow`, ``SFMModelConfig.flow_space``).
+    """
+
+    def __init__(
+        self,
+        length: int,
+        channels: int,
+        dim: int = 128,
+        depth: int = 3,
+        heads: int = 4,
+        cond_dim: int = 0,
+        self_condition: bool = False,
+        context_token: bool = False,
+    ) -> None:
+        super().__init__()
+        self.length, self.dim = length, dim
+        self.step_in = nn.Linear(channels, dim)
+        self.register_buffer(
+            "positions",
+            sinusoidal(torch.arange(length, dtype=torch.float32), dim, 2 * length),
+            persistent=False,
+        )
+        self.position = nn.Linear(dim, dim)
+        self.add_conditioned_layers(dim, depth, heads, cond_dim, out_features=channels)
+        if self_condition:  # registered last: without it a seed gives the same weights as before
+            self.add_self_condition(channels)
+        if context_token:
+            self.add_context_token()
+
+    def forward(
+        self,
+        z_t: Tensor,
+        t: Tensor,
+        context: Tensor | None = None,
+        drop: Tensor | None = None,
+        valid_len: Tensor | None = None,
+        previous: Tensor | None = None,
+    ) -> Tensor:
+        b = z_t.shape[0]
+        if valid_len is None:
+            valid_len = torch.full((b,), float(self.length), device=z_t.device)
+        tokens = self.step_in(z_t.transpose(1, 2)) + self.position(self.positions)[None]
+        tokens = self.embed_previous(tokens, None if previous is None else previous.transpose(1, 2))
+        time = self.time(sinusoidal(t * 1000, self.dim))
+        return self.head(self.features(tokens, time, context, drop, valid_len)).transpose(1, 2)
+
+
 def self_conditioning_input(first_pass: Callable[[], Tensor], rate: float = 0.5) -> Tensor:
     """The previous-estimate input of one training batch: for a random ``rate`` of the rows, the
     endpoint estimate ``first_pass()`` gives (the network fed no estimate), without gradient, as

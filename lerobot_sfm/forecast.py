@@ -196,8 +196,8 @@ class Forecaster:
 
     @property
     def source_rows(self) -> int:
-        """Rows of the flow's source noise per step: sfm's atoms (placements), dense's coordinates."""
-        return self.model.dictionary.num_atoms if self.method == "sfm" else self.config.channels
+        """Rows of the flow's source noise per step: sfm's (:attr:`SFMModel.flow_rows`), dense's coordinates."""
+        return self.model.flow_rows if self.method == "sfm" else self.config.channels
 
     def _check(self, x: Tensor, steps: int, what: str) -> None:
         if x.dim() != 3 or x.shape[1] != self.config.channels or x.shape[2] != steps:

@@ -19,10 +19,12 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .energy import EnergyWeights, legality_energy, reconstruction, step_weights
 from .flow import (
+    DenseVelocityNet,
     VelocityNet,
     check_time_shift,
     endpoint,
@@ -41,12 +43,16 @@ from .placement import (
     best_chain,
     binarize,
     chain_event_costs,
+    chain_sequence,
     continuity_costs,
     decompose,
     event_costs,
     event_ends,
     gate,
     one_per_onset,
+    sequence_chain,
+    sequence_endpoint,
+    sequence_points,
     straight_through_bernoulli,
     straight_through_categorical,
     synthesize,
@@ -58,6 +64,7 @@ from .primitives import PrimitiveDictionary
 PLACEMENTS = ("encoder", "table", "tiling")
 ONSET_DRAWS = {"bernoulli": straight_through_bernoulli, "categorical": straight_through_categorical}
 FLOW_OUTPUTS = ("velocity", "posterior", "endpoint")
+FLOW_SPACES = ("placement", "sequence")
 # smallest 1 - t by which an endpoint-parameterised velocity (E[R | Z_t] - Z_t) / (1 - t) is divided:
 # the loss stays bounded near t = 1 (as in Li & He 2025), and Euler (t <= 1 - 1/steps) never reaches it
 MIN_REMAINING = 0.05
@@ -134,6 +141,17 @@ class SFMModelConfig:
             Measured (``docs/benchmarks.md``): on B5's 100-step paths level with the velocity in
             the forward displacement frame and better in the goal frame; on PushT's chunks (``L =
             16``) worse; hence off.
+        flow_space: what the flow generates. ``"placement"``: the ``M x L`` onset matrix (METHOD's
+            flow, atoms for tokens). ``"sequence"`` (needs ``placement="tiling"``): the tiling's chain
+            written as the sequence of its atoms, ``L`` slots of one atom or "none" each, one-hot
+            scaled to +-1 (:func:`lerobot_sfm.placement.sequence_points`), slots for tokens (the
+            dense ablation's network); the network gives each slot's logits, trained by
+            cross-entropy against the chain of ``R_dec``, and sampling heads for their softmax. Every
+            point then decodes to a legal chain (:func:`lerobot_sfm.placement.sequence_chain`), where
+            a blend of two placement matrices is no chain and the nearest-chain decoding guesses.
+            The joint, conditional form of :class:`lerobot_sfm.sequence.ChainSequenceFlow`;
+            ``Psi(R_flow)`` prices the chain of the logits' argmax (a constant: it trains the atoms
+            only). Default ``"placement"``.
         residual: add a small learned correction to the synthesis (METHOD's precision lever; off
             by default, so that every generated step is an atom's column verbatim).
         context_probe: weight of an auxiliary loss in training only: a linear read-out of the context
@@ -180,6 +198,7 @@ class SFMModelConfig:
     time_tokens: bool = False
     context_token: bool = False
     flow_output: str = "velocity"
+    flow_space: str = "placement"
     residual: bool = False
     context_probe: float = 0.0
     context_hint: bool = False
@@ -218,6 +237,7 @@ class SFMModelConfig:
                 f"t = 1, where the {self.flow_output}'s velocity (E[R | Z_t] - Z_t) / (1 - t) is undefined; "
                 "use 'euler'"
             )
+        check_flow_space(self)
         if self.context_probe < 0:
             raise ValueError(f"context_probe must be >= 0 (0: no read-out), got {self.context_probe}")
         if self.context_probe and self.cond_dim == 0:
@@ -234,6 +254,30 @@ class SFMModelConfig:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+
+def check_flow_space(config) -> None:
+    """Raise ``ValueError`` naming the settings to change when ``config.flow_space`` (an
+    :class:`SFMModelConfig` or the policy's ``SFMConfig``) cannot go with the others."""
+    c = config
+    if c.flow_space not in FLOW_SPACES:
+        raise ValueError(f"flow_space must be one of {FLOW_SPACES}, got {c.flow_space!r}")
+    if c.flow_space == "placement":
+        return
+    clashes = {
+        "placement='tiling'": c.placement != "tiling",
+        "flow_output='velocity'": c.flow_output != "velocity",
+        "sampler='euler'": c.sampler != "euler",
+        "self_condition=False": c.self_condition,
+        "time_tokens=False": c.time_tokens,
+        "context_hint=False": c.context_hint,
+    }
+    if any(clashes.values()):
+        needed = ", ".join(k for k, bad in clashes.items() if bad)
+        raise ValueError(
+            "flow_space='sequence' generates the tiling's chain as atom ids, with slots for tokens and "
+            f"logits for output; it needs {needed}"
+        )
 
 
 def check_flow_draws(draws: int) -> None:
@@ -505,19 +549,30 @@ class SFMModel(nn.Module):
         else:
             self.placement = None  # tiling: inferred, nothing to learn
         self.context_encoder = context_encoder(c)
-        self.velocity = VelocityNet(
-            c.length,
-            c.channels,
-            c.max_atom_len,
-            c.dim,
-            c.depth,
-            c.heads,
-            cond_dim=c.dim if c.cond_dim else 0,
-            time_tokens=c.time_tokens,
-            context_token=c.context_token,
-            hint=c.context_hint,
-            self_condition=c.self_condition,
-        )
+        if c.flow_space == "sequence":  # L slots: a chain of atoms at least one step wide fits
+            self.velocity = DenseVelocityNet(
+                c.length,
+                c.num_atoms + 1,
+                c.dim,
+                c.depth,
+                c.heads,
+                cond_dim=c.dim if c.cond_dim else 0,
+                context_token=c.context_token,
+            )
+        else:
+            self.velocity = VelocityNet(
+                c.length,
+                c.channels,
+                c.max_atom_len,
+                c.dim,
+                c.depth,
+                c.heads,
+                cond_dim=c.dim if c.cond_dim else 0,
+                time_tokens=c.time_tokens,
+                context_token=c.context_token,
+                hint=c.context_hint,
+                self_condition=c.self_condition,
+            )
         self.residual = (
             ResidualCorrection(c.channels, c.dim if c.cond_dim else 0, c.encoder_hidden)
             if c.residual
@@ -608,6 +663,12 @@ class SFMModel(nn.Module):
         return total, terms, x_hat
 
     # ----------------------------------------------------------------------------- flow side
+    @property
+    def flow_rows(self) -> int:
+        """Rows of the flow's points ``(B, rows, L)``: ``M`` onset rows, or ``M + 1`` atom ids per slot
+        (``flow_space="sequence"``)."""
+        return self.config.num_atoms + (self.config.flow_space == "sequence")
+
     def encode_context(self, cond: Tensor | None) -> Tensor | None:
         return None if cond is None or self.context_encoder is None else self.context_encoder(cond)
 
@@ -627,13 +688,16 @@ class SFMModel(nn.Module):
     def velocity_from(self, out: Tensor, z: Tensor, t: Tensor) -> Tensor:
         """``dZ/dt`` from the network's raw output: itself, or ``(E[R | Z_t] - Z_t) / (1 - t)`` where
         the output gives ``E[R | Z_t]`` (:meth:`flow_endpoint`)."""
-        if self.config.flow_output == "velocity":
+        if self.config.flow_output == "velocity" and self.config.flow_space == "placement":
             return out
         return (self.flow_endpoint(out, z, t) - z) / (1 - t).clamp(min=MIN_REMAINING).view(-1, 1, 1)
 
     def flow_endpoint(self, out: Tensor, z: Tensor, t: Tensor) -> Tensor:
         """``R_flow``, the clean endpoint the network's raw output gives at ``(z, t)``: ``Z_t + (1 - t)
-        v`` of a velocity, the softmax of onset logits (``"posterior"``), the output (``"endpoint"``)."""
+        v`` of a velocity, the softmax of onset logits (``"posterior"``), the output (``"endpoint"``);
+        with ``flow_space="sequence"``, the slots' softmax scaled to +-1."""
+        if self.config.flow_space == "sequence":
+            return sequence_endpoint(out)
         kind = self.config.flow_output
         if kind == "velocity":
             return endpoint(z, t, out)
@@ -648,7 +712,10 @@ class SFMModel(nn.Module):
         valid_len: Tensor | None = None,
         previous: Tensor | None = None,
     ) -> Tensor:
-        """The velocity network's raw ``(B, M, L)`` output: velocities, onset logits or endpoints (``flow_output``)."""
+        """The velocity network's raw ``(B, M, L)`` output: velocities, onset logits or endpoints
+        (``flow_output``); with ``flow_space="sequence"``, ``(B, M + 1, L)`` logits of each slot's atom."""
+        if self.config.flow_space == "sequence":
+            return self.velocity(z, t, h, drop, valid_len)
         d = self.dictionary
         hint = None
         if self.config.context_hint and h is not None:
@@ -656,6 +723,27 @@ class SFMModel(nn.Module):
             if drop is not None:  # the null context carries no hint either
                 hint = hint * (~drop).to(hint.dtype)[:, None, None]
         return self.velocity(z, t, d.soft_widths(), d.effective_atoms(), h, drop, valid_len, hint, previous)
+
+    def sequence_events(self, scores: Tensor) -> Tensor:
+        """The legal chains ``(B, M, L)`` of each slot's highest-scoring atom ("none" excluded), from
+        ``(B, M + 1, L)`` logits or sampled points (``flow_space="sequence"``)."""
+        m = self.config.num_atoms
+        return sequence_chain(scores[:, :m].argmax(1), self.dictionary.integer_widths(), self.config.length)
+
+    def known_sequence(self, known: Tensor, known_mask: Tensor) -> dict[str, Tensor]:
+        """A placement's known onset columns (``known`` ``(B, M, L)`` with ``known_mask`` ``(B, 1, L)``,
+        a prefix's events) as the sequence flow's known slots: the atoms of the events that start in
+        those columns, in order, fix the first slots (``known`` and ``known_mask`` for
+        :func:`sample_flow`)."""
+        if known.shape[1:] != (self.config.num_atoms, self.config.length) or known_mask.shape[1] != 1:
+            raise ValueError(
+                f"known must be (B, M, L) = (B, {self.config.num_atoms}, {self.config.length}) placements with "
+                f"known_mask (B, 1, L), got {tuple(known.shape)} and {tuple(known_mask.shape)}"
+            )
+        events = known * known_mask.to(known.dtype)
+        ids = chain_sequence(events, self.config.length)
+        fixed = torch.arange(self.config.length, device=known.device)[None] < events.sum((1, 2))[:, None]
+        return {"known": sequence_points(ids, self.config.num_atoms), "known_mask": fixed[:, None]}
 
     def context_readout_trajectory(self, h: Tensor) -> Tensor:
         """``(B, C, L)``: the trajectory the read-out says from context features ``h`` (``context_probe``)."""
@@ -695,10 +783,14 @@ class SFMModel(nn.Module):
         psi_dec, terms, x_dec = self.energy(x, valid, r_dec)
 
         h = self.encode_context(cond)
+        flow_target, ids = r_dec.detach() if c.detach_target else r_dec, None
+        if c.flow_space == "sequence":  # the tiling's chain (constants) as its atom ids
+            ids = chain_sequence(r_dec, c.length)
+            flow_target = sequence_points(ids, c.num_atoms)
         # the flow's terms over flow_draws noise draws per trajectory, then averaged per trajectory
         draws = c.flow_draws
-        target, x_draws, valid_draws, onsets_draws, h_draws = repeat_draws(
-            draws, r_dec.detach() if c.detach_target else r_dec, x, valid, onsets, h
+        target, x_draws, valid_draws, onsets_draws, h_draws, ids = repeat_draws(
+            draws, flow_target, x, valid, onsets, h, ids
         )
         z0 = c.sigma * torch.randn_like(target)
         t = shift_time(torch.rand(b * draws, device=x.device), c.time_shift)
@@ -711,13 +803,19 @@ class SFMModel(nn.Module):
                 lambda: self.flow_endpoint(self.flow_head(z_t, t, h_draws, drop, valid_len), z_t, t)
             )
         out = self.flow_head(z_t, t, h_draws, drop, valid_len, previous)
-        if c.flow_output == "posterior":
-            fm = onset_cross_entropy(out, target, onsets_draws[:, 0]) / valid_len.clamp(min=1)
+        if c.flow_space == "sequence":
+            # the clean atom of every slot; R_flow: the chain of the most likely ones (no gradient
+            # reaches the network through it, Psi(R_flow) trains the atoms)
+            fm = F.cross_entropy(out, ids, reduction="none").mean(-1)
+            r_flow = self.sequence_events(out)
         else:
-            v = self.velocity_from(out, z_t, t)
-            fm = ((v - v_target) ** 2 * onsets_draws).sum((1, 2)) / (c.num_atoms * valid_len.clamp(min=1))
-        r_end = self.flow_endpoint(out, z_t, t)
-        r_flow = one_per_onset(binarize(r_end) * onsets_draws, r_end)
+            if c.flow_output == "posterior":
+                fm = onset_cross_entropy(out, target, onsets_draws[:, 0]) / valid_len.clamp(min=1)
+            else:
+                v = self.velocity_from(out, z_t, t)
+                fm = ((v - v_target) ** 2 * onsets_draws).sum((1, 2)) / (c.num_atoms * valid_len.clamp(min=1))
+            r_end = self.flow_endpoint(out, z_t, t)
+            r_flow = one_per_onset(binarize(r_end) * onsets_draws, r_end)
         psi_flow = self.energy(x_draws, valid_draws, r_flow)[0]
         fm, psi_flow = mean_over_draws(fm, draws), mean_over_draws(psi_flow, draws)
         loss = psi_dec + fm + c.beta * psi_flow
@@ -772,6 +870,11 @@ class SFMModel(nn.Module):
         heads for the legal chain nearest the flow's current endpoint (:func:`sample_flow`'s
         ``snap``), so the path stays among placements the dictionary side can produce.
 
+        With ``flow_space="sequence"`` the flow samples the chain itself, as atom ids per slot
+        (:meth:`sequence_events`), and the options that price a nearest chain are refused; ``known``
+        placements fix the slots of the events that start in the known columns
+        (:meth:`known_sequence`), so a prefix's chain stays and the flow continues it.
+
         ``grad`` keeps the gradients (the tiling's chain has none): the thresholded events pass
         them straight through to the flow (:func:`lerobot_sfm.placement.binarize`), for training
         on the samples themselves (best-of-K tuning).
@@ -796,6 +899,18 @@ class SFMModel(nn.Module):
                 )
             if target_weight and target is None:
                 raise ValueError("target_weight prices the chain against a target trajectory: pass target")
+            if self.config.flow_space == "sequence":
+                if start_weight or continuity or target_weight or each_step or transition is not None:
+                    raise ValueError(
+                        "start_weight, continuity, transition, target_weight and each_step price the chain "
+                        "nearest a placement flow's endpoint; flow_space='sequence' samples the chain itself: "
+                        "leave them unset"
+                    )
+                if options.get("known") is not None and options.get("known_mask") is not None:
+                    options = {**options, **self.known_sequence(options["known"], options["known_mask"])}
+                with self.dictionary.frozen():
+                    z1, inside = sample_flow(self, self.flow_rows, cond, num_samples, **options)
+                    return self.sequence_events(z1) * inside  # the chain up to each valid_len
             if self.config.placement != "tiling":
                 with self.dictionary.frozen():  # the atoms do not change between network steps
                     z1, onsets = sample_flow(self, self.dictionary.num_atoms, cond, num_samples, **options)
@@ -870,11 +985,19 @@ class SFMModel(nn.Module):
     def prune(self, usage: Tensor, min_fraction: float = 0.0) -> Tensor:
         """Remove atoms owning at most ``min_fraction`` of all owned steps; returns the keep mask.
 
-        The velocity network's tokens have no per-atom parameters, so it serves the smaller set.
+        The placement flow's tokens have no per-atom parameters, so it serves the smaller set; the
+        sequence flow's one-hot input and logit rows of the removed atoms are dropped.
         """
         keep = usage > min_fraction * usage.sum()
         self.dictionary.keep(keep)
         if self.placement is not None:
             self.placement.keep(keep)
+        if self.config.flow_space == "sequence":
+            rows = torch.cat([keep, keep.new_ones(1)])  # "none" stays
+            net = self.velocity
+            net.step_in.weight = nn.Parameter(net.step_in.weight[:, rows])
+            net.head.weight = nn.Parameter(net.head.weight[rows])
+            net.head.bias = nn.Parameter(net.head.bias[rows])
+            net.step_in.in_features = net.head.out_features = int(rows.sum())
         self.config.num_atoms = int(keep.sum())
         return keep

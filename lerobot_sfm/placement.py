@@ -276,6 +276,18 @@ def chain_sequence(events: Tensor, slots: int) -> Tensor:
     return ids
 
 
+def sequence_points(ids: Tensor, num_atoms: int) -> Tensor:
+    """Atom sequences ``ids`` ``(B, S)`` (``num_atoms``: no atom) as the points a flow on them lives
+    on: one-hot over ``M + 1`` rows per slot scaled to +-1 ``(B, M + 1, S)`` (Analog Bits' scaling)."""
+    return 2 * torch.nn.functional.one_hot(ids, num_atoms + 1).transpose(1, 2).to(torch.float32) - 1
+
+
+def sequence_endpoint(logits: Tensor) -> Tensor:
+    """The expected clean point ``2 softmax - 1`` ``(B, M + 1, S)`` of per-slot atom ``logits``: where a
+    flow on :func:`sequence_points` heads from ``Z_t``, ``v = (endpoint - Z_t) / (1 - t)``."""
+    return 2 * logits.softmax(1) - 1
+
+
 def sequence_slots(widths: Tensor, length: int) -> int:
     """How many atoms a chain over ``length`` steps can hold at most: ``ceil(L / shortest width)``,
     the slots an atom sequence needs so that any sequence reaches the end (:func:`sequence_chain`)."""

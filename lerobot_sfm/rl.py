@@ -72,7 +72,7 @@ def chunk_noise(td: TensorDictBase, shape: tuple[int, ...], key=NOISE_KEY) -> Te
     if noise is not None:
         if tuple(noise.shape) != tuple(shape):
             raise ValueError(
-                f"{key} must be {tuple(shape)} (B, num_atoms, chunk_size), got {tuple(noise.shape)}"
+                f"{key} must be {tuple(shape)} (B, the flow's rows, chunk_size), got {tuple(noise.shape)}"
             )
         return noise
     if exploration_type() == ExplorationType.DETERMINISTIC:

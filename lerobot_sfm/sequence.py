@@ -27,9 +27,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from .dense import DenseVelocityNet
-from .flow import integrate, interpolate
-from .placement import chain_sequence, sequence_chain, sequence_slots
+from .flow import DenseVelocityNet, integrate, interpolate
+from .placement import chain_sequence, sequence_chain, sequence_endpoint, sequence_points, sequence_slots
 from .train import fit
 
 
@@ -75,7 +74,7 @@ class ChainSequenceFlow(nn.Module):
 
     def points(self, ids: Tensor) -> Tensor:
         """Atom ids ``(B, S)`` to the flow's clean points ``(B, M + 1, S)`` in +-1."""
-        return 2 * F.one_hot(ids, self.num_atoms + 1).transpose(1, 2).to(torch.float32) - 1
+        return sequence_points(ids, self.num_atoms)
 
     def logits(self, z: Tensor, t: Tensor) -> Tensor:
         """The clean sequence's logits ``(B, M + 1, S)`` from ``Z_t``."""
@@ -112,8 +111,9 @@ class ChainSequenceFlow(nn.Module):
         )
 
         def velocity(z: Tensor, t: Tensor) -> Tensor:
-            x_hat = 2 * self.logits(z, t).softmax(1) - 1
-            return (x_hat - z) / (1 - t).view(-1, 1, 1)  # t < 1 at every Euler step
+            return (sequence_endpoint(self.logits(z, t)) - z) / (1 - t).view(
+                -1, 1, 1
+            )  # t < 1 at every Euler step
 
         return integrate(velocity, z0, steps or self.sample_steps)
 

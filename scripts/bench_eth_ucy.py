@@ -121,6 +121,13 @@ def add_common_args(p: argparse.ArgumentParser, default_steps: int = 3000) -> No
         help="how sfm's dictionary side infers placements (SFMModelConfig.placement)",
     )
     p.add_argument(
+        "--flow-space",
+        default="placement",
+        choices=("placement", "sequence"),
+        help="what sfm's flow generates: the placement matrix, or (with --placement tiling) the chain as its "
+        "atom ids (SFMModelConfig.flow_space)",
+    )
+    p.add_argument(
         "--onset-draw",
         default="bernoulli",
         choices=("bernoulli", "categorical"),
@@ -225,6 +232,8 @@ def settings(args: argparse.Namespace) -> dict:
         sfm["placement"] = args.placement
     if args.onset_draw != "bernoulli":
         sfm["onset_draw"] = args.onset_draw
+    if args.flow_space != "placement":
+        sfm["flow_space"] = args.flow_space
     steps = args.steps if args.steps is not None else steps
     batch = min(args.batch_size, 16) if args.smoke else args.batch_size
     cfg = {"steps": steps, "batch_size": batch, "lr": args.lr, "frame": args.frame, "net": net, "sfm": sfm}

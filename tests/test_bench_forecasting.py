@@ -308,6 +308,9 @@ def test_bench_rows_are_reused_across_processes_and_only_with_the_same_settings(
     assert "time_shift" not in settings()["net"], "rows saved before the option existed stay reusable"
     for method in ("sfm", "dense"):
         assert bench.build(method, 2, 8, 12, settings("--time-shift", "3")).config.time_shift == 3.0
+    assert "flow_space" not in settings()["sfm"], "rows saved before the option existed stay reusable"
+    sequence = bench.build("sfm", 2, 8, 12, settings("--placement", "tiling", "--flow-space", "sequence"))
+    assert sequence.model.config.flow_space == "sequence" and sequence.source_rows == sequence.model.flow_rows
 
 
 def test_bench_row_does_not_depend_on_the_rows_computed_before_it(shared_data, tmp_path):

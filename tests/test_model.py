@@ -973,3 +973,93 @@ def test_the_sequence_flow_refuses_chains_of_another_shape_and_bad_settings():
         ChainSequenceFlow(torch.ones(3), 10, sample_steps=0)
     with pytest.raises(ValueError, match="temperature must be >= 0"):
         flow.sample(2, temperature=-1)
+
+
+def sequence_model(**kw) -> SFMModel:
+    """A conditional tiling model whose flow generates the chain's atom ids (``flow_space="sequence"``)."""
+    torch.manual_seed(0)
+    model = small_model(placement="tiling", flow_space="sequence", context_token=True, **kw)
+    model.dictionary.init_from_segments(batch()[0])
+    return model
+
+
+def test_the_joint_sequence_flow_learns_each_contexts_chain_and_samples_legal_chains():
+    """Trained on the tiling's chains of six trajectories, each with its own context, the flow's
+    deterministic sample for each context is that trajectory's chain; every sample is a legal chain
+    up to its length; the loss reaches the atoms (through ``Psi``) and the flow's network."""
+    model = sequence_model()
+    x, cond = batch()
+    assert model.flow_rows == 9 and model.velocity.head.out_features == 9  # 8 atoms and "none"
+    loss, parts = model.loss(x, cond=cond)
+    loss.mean().backward()
+    for name in (
+        "dictionary.atoms",
+        "velocity.head.weight",
+    ):  # the rest after a step: the head starts at zero
+        grad = model.get_parameter(name).grad
+        assert grad is not None and grad.abs().sum() > 0, name
+    assert torch.isfinite(parts["psi_flow"]).all() and (parts["flow"] > 0).all()
+
+    model.dictionary.requires_grad_(False)  # fixed atoms: fixed chains to learn
+    chains = model.infer_placement(x)
+    optimizer = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=3e-3)
+    for _ in range(600):
+        loss, parts = model.loss(x, cond=cond)
+        optimizer.zero_grad()
+        loss.mean().backward()
+        optimizer.step()
+    model.eval()
+    deterministic = model.sample_placement(cond, noise=torch.zeros(6, 9, 16))
+    torch.testing.assert_close(deterministic, chains, msg="each context's own chain")
+    torch.testing.assert_close(model.generate(cond, noise=torch.zeros(6, 9, 16))[:, 0], model.decode(chains))
+
+    widths = model.dictionary.integer_widths().round()
+    lengths = torch.tensor([16.0, 11.0, 7.0]).repeat_interleave(2)
+    events = model.sample_placement(cond[:3], 2, valid_len=lengths)
+    assert_legal_chains(events, widths, lengths.long().tolist())
+
+
+def test_the_joint_sequence_flow_refuses_what_it_cannot_do_and_prunes():
+    with pytest.raises(ValueError, match="it needs placement='tiling'"):
+        small_model(flow_space="sequence")
+    with pytest.raises(ValueError, match="it needs sampler='euler', self_condition=False, time_tokens=False"):
+        small_model(
+            placement="tiling", flow_space="sequence", sampler="heun", self_condition=True, time_tokens=True
+        )
+    with pytest.raises(ValueError, match="flow_space must be one of"):
+        small_model(flow_space="slots")
+    model = sequence_model()
+    _, cond = batch()
+    with pytest.raises(ValueError, match="samples the chain itself: leave them unset"):
+        model.sample_placement(cond, continuity=1.0)
+    with pytest.raises(ValueError, match=r"noise must be \(B \* num_samples, 9, L\)"):
+        model.sample_placement(cond, noise=torch.zeros(6, 8, 16))
+
+    keep = model.prune(torch.tensor([5.0, 0, 3, 0, 4, 2, 1, 6]), min_fraction=0.0)
+    assert int(keep.sum()) == 6 and model.flow_rows == 7
+    with torch.no_grad():  # a non-zero head, so the kept rows' logits are tested
+        model.velocity.head.weight.normal_(0, 0.5)
+    events = model.sample_placement(cond)
+    assert events.shape == (6, 6, 16)
+    assert_legal_chains(events, model.dictionary.integer_widths().round(), [16] * 6)
+
+
+def test_the_joint_sequence_flow_continues_a_known_prefix_chain():
+    """``known`` placements with ``known_mask`` over a prefix: the events that start in the prefix
+    are the sample's first events, exactly, and the flow continues the chain from where they end."""
+    model = sequence_model()
+    with torch.no_grad():  # a non-zero head: the free slots are the flow's
+        model.velocity.head.weight.normal_(0, 0.5)
+    x, cond = batch()
+    valid = torch.zeros(6, 16, dtype=torch.bool)
+    valid[:, :6] = True
+    prefix = model.infer_placement(x, valid)  # the chain of each trajectory's first 6 steps
+    mask = (torch.arange(16) < 6)[None, None].expand(6, 1, -1)
+    events = model.sample_placement(cond, 3, known=prefix, known_mask=mask)
+    assert_legal_chains(events, model.dictionary.integer_widths().round(), [16] * 18)
+    for row, chain in zip(events, prefix.repeat_interleave(3, dim=0), strict=True):
+        known = chain_order(chain)
+        assert chain_order(row)[: len(known)] == known
+        torch.testing.assert_close(row * chain, chain, msg="the prefix's events where they were")
+    with pytest.raises(ValueError, match=r"known must be \(B, M, L\) = \(B, 8, 16\) placements"):
+        model.sample_placement(cond, known=prefix[:, :4], known_mask=mask)

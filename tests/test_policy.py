@@ -224,6 +224,9 @@ def test_ema_averages_the_trained_weights_samples_with_them_and_round_trips(tmp_
         (dict(ema_decay=1.0), "ema_decay must be in"),
         (dict(temporal_ensemble_coeff=0.01), "set n_action_steps=1"),
         (dict(observation_noise=-0.1), "observation_noise must be >= 0"),
+        (dict(flow_space="sequence"), "it needs placement='tiling'"),
+        (dict(flow_space="sequence", placement="tiling", decode_start=1.0), "samples the chain itself"),
+        (dict(flow_space="chain"), "flow_space must be one of"),
     ],
 )
 def test_config_rejects_bad_values(kw, match):
@@ -703,3 +706,39 @@ def test_config_file_trains_with_streaming(pusht_dataset, tmp_path):
     cmd[cmd.index("--num_workers=0")] = "--num_workers=1"
     run(cmd, tmp_path)
     assert (out / "checkpoints" / "000002" / "pretrained_model" / "model.safetensors").is_file()
+
+
+def test_the_sequence_flow_policy_samples_legal_chains_and_reloads_them(tmp_path):
+    """``flow_space="sequence"``: the flow's noise has a row per atom and one for "none"; every
+    chunk is the composition of a legal chain of atoms over the whole chunk; save and load give the
+    same chunk for the same noise; ``hold_noise`` holds noise of that shape."""
+    policy = make_policy(placement="tiling", flow_space="sequence", context_token=True)
+    assert policy.model.flow_rows == 9 and policy.model.config.flow_space == "sequence"
+    policy.train()
+    loss, parts = policy.forward(train_batch())
+    assert torch.isfinite(loss) and parts["flow"] > 0
+    policy.eval()
+    with torch.no_grad():  # an untrained head says zero logits: give the flow something to say
+        for p in policy.model.velocity.parameters():
+            p.add_(0.3 * torch.randn_like(p))
+    obs = observation(train_batch(seed=1))
+    noise = torch.randn(4, 9, 8, generator=torch.Generator().manual_seed(3))
+    chunk = policy.predict_action_chunk(obs, noise=noise)
+    events = policy._last_placement
+    widths = policy.model.dictionary.integer_widths().round().long()
+    for row in events:
+        atoms, onsets = row.nonzero(as_tuple=True)
+        order = onsets.argsort()
+        starts, ends = onsets[order], onsets[order] + widths[atoms[order]]
+        assert starts[0] == 0 and (starts[1:] == ends[:-1]).all() and ends[-1] >= 8
+    torch.testing.assert_close(chunk, policy._from_model_frame(policy.model.decode(events), obs))
+
+    policy.save_pretrained(tmp_path / "ckpt")
+    loaded = SFMPolicy.from_pretrained(tmp_path / "ckpt")
+    assert loaded.config.flow_space == "sequence"
+    torch.testing.assert_close(loaded.predict_action_chunk(obs, noise=noise), chunk)
+    assert loaded.last_events == policy.last_events
+
+    held = make_policy(placement="tiling", flow_space="sequence", hold_noise=True).eval()
+    held.select_action(obs)
+    assert held._held_noise.shape == (4, 9, 8)

@@ -34,10 +34,11 @@ def checkpoint(sfm_checkpoint) -> Path:
     return sfm_checkpoint
 
 
-def untrained(seed: int = 0):
-    """``(policy, preprocessor, postprocessor)`` in process: untrained, PushT's 0..512 ranges as stats."""
+def untrained(seed: int = 0, **options):
+    """``(policy, preprocessor, postprocessor)`` in process: untrained, PushT's 0..512 ranges as stats;
+    ``options`` are more ``SFMConfig`` fields."""
     torch.manual_seed(seed)
-    cfg = SFMConfig(device="cpu", **SMALL, **features())
+    cfg = SFMConfig(device="cpu", **SMALL, **features(), **options)
     stats = {
         k: {"min": torch.zeros(ft.shape), "max": torch.full(ft.shape, 512.0)}
         for k, ft in {**cfg.input_features, **cfg.output_features}.items()
@@ -116,6 +117,26 @@ def test_actor_noise_key_and_events(load):
         det = actor(td.clone())["vla_action", "chunk"]
     zeros = torch.zeros_like(noise)
     torch.testing.assert_close(det, post_ref(reference.predict_action_chunk(pre_ref(obs), noise=zeros)))
+
+
+def test_actor_takes_the_sequence_flows_noise():
+    """With ``flow_space="sequence"`` the noise key holds a row per atom and one for "none"; the
+    events the actor writes are still ``(B, M, chunk_size)``."""
+    policy, pre, post = untrained(placement="tiling", flow_space="sequence")
+    cfg = policy.config
+    actor = SFMActor(policy, pre, post)
+    td = TensorDict(
+        {
+            ("observation", "state"): torch.full((3, cfg.n_obs_steps, 2), 200.0),
+            ("observation", "environment_state"): torch.full((3, cfg.n_obs_steps, 16), 300.0),
+        },
+        batch_size=[3],
+    )
+    out = actor(td.clone().set(rl.NOISE_KEY, torch.randn(3, cfg.num_atoms + 1, cfg.chunk_size)))
+    assert out[rl.EVENTS_KEY].shape == (3, cfg.num_atoms, cfg.chunk_size)
+    assert (out[rl.EVENTS_KEY].sum((1, 2)) >= 1).all()
+    with pytest.raises(ValueError, match=r"must be \(3, 9, 8\)"):
+        actor(td.clone().set(rl.NOISE_KEY, torch.randn(3, cfg.num_atoms, cfg.chunk_size)))
 
 
 @pytest.mark.slow

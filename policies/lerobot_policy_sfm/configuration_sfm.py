@@ -11,7 +11,7 @@ from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
 
 from lerobot_sfm.augment import reflection_affine
 from lerobot_sfm.flow import check_time_shift
-from lerobot_sfm.model import FLOW_OUTPUTS, ONSET_DRAWS, check_flow_draws
+from lerobot_sfm.model import FLOW_OUTPUTS, ONSET_DRAWS, check_flow_draws, check_flow_space
 
 ACTION_FRAMES = ("relative", "displacement", "absolute")
 PLACEMENTS = ("encoder", "tiling")
@@ -139,6 +139,11 @@ class SFMConfig(PreTrainedConfig):
             with cross-entropy, and the velocity follows from their softmax; ``"endpoint"``, it gives
             the clean placement and the velocity follows from it, regressed as ``"velocity"`` is
             (``SFMModelConfig.flow_output``; both need ``sampler="euler"``). Default ``"velocity"``.
+        flow_space: what the flow generates (``SFMModelConfig.flow_space``): ``"placement"``, the
+            ``M x chunk_size`` onset matrix (METHOD's); ``"sequence"`` (needs ``placement="tiling"``),
+            the tiling's chain of the chunk written as its atom ids, one per slot, trained by
+            cross-entropy, so every sample is a legal chain with no nearest-chain decoding (the
+            ``decode_*`` options are then refused). Default ``"placement"``.
         residual: add a small learned correction (context-conditioned conv net) to the composed
             chunk, for precision finer than the atoms; the events stay readable in ``last_events``.
             Default False (the chunk is the atoms' columns verbatim).
@@ -233,6 +238,7 @@ class SFMConfig(PreTrainedConfig):
     time_tokens: bool = False
     context_token: bool = False
     flow_output: str = "velocity"
+    flow_space: str = "placement"
     residual: bool = False
     context_probe: float = 0.0
     context_hint: bool = False
@@ -361,6 +367,18 @@ class SFMConfig(PreTrainedConfig):
             raise ValueError(f"onset_draw must be one of {tuple(ONSET_DRAWS)}, got {self.onset_draw!r}")
         if self.flow_output not in FLOW_OUTPUTS:
             raise ValueError(f"flow_output must be one of {FLOW_OUTPUTS}, got {self.flow_output!r}")
+        check_flow_space(self)
+        chain_pricing = {
+            "decode_continuity": self.decode_continuity,
+            "decode_start": self.decode_start,
+            "decode_readout": self.decode_readout,
+            "decode_each_step": self.decode_each_step,
+        }
+        if self.flow_space == "sequence" and any(chain_pricing.values()):
+            raise ValueError(
+                f"{', '.join(k for k, v in chain_pricing.items() if v)} price the chain nearest a placement "
+                "flow's endpoint; flow_space='sequence' samples the chain itself: leave them at 0"
+            )
         if self.flow_output != "velocity" and self.sampler != "euler":
             raise ValueError(
                 f"flow_output={self.flow_output!r} samples with sampler='euler' only (got {self.sampler!r}): its "

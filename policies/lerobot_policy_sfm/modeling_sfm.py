@@ -130,6 +130,7 @@ class SFMPolicy(PreTrainedPolicy):
                 time_tokens=config.time_tokens,
                 context_token=config.context_token,
                 flow_output=config.flow_output,
+                flow_space=config.flow_space,
                 residual=config.residual,
                 context_probe=config.context_probe,
                 context_hint=config.context_hint,
@@ -456,13 +457,13 @@ class SFMPolicy(PreTrainedPolicy):
         return self._steps(batch, OBS_STATE, 1)[:, -1] if self.config.relative_actions else None
 
     def _episode_noise(self, rows: int) -> Tensor:
-        """``(rows, M, chunk_size)``: the flow's source noise drawn at an episode's first chunk
+        """``(rows, M, chunk_size)`` (``M + 1`` with ``flow_space="sequence"``): the flow's source noise drawn at an episode's first chunk
         (``config.sample_temperature`` times the training std) and reused until :meth:`reset`
         (``hold_noise``), so every chunk of the episode comes from the same point of the source."""
         held = self._held_noise
         if held is None or held.shape[0] != rows:  # a new episode, or a batch of another size
             model = self.inference_model
-            shape = (rows, model.dictionary.num_atoms, self.config.chunk_size)
+            shape = (rows, model.flow_rows, self.config.chunk_size)
             std = self.config.sample_temperature * model.config.sigma
             held = std * torch.randn(shape, device=model.dictionary.atoms.device)
             self._held_noise = held

@@ -87,8 +87,9 @@ class SFMActor(TensorDictModuleBase):
         batch = self.preprocessor(_observation_batch(self.policy, td))
         model = self.policy.model
         shape = (td.shape[0], model.config.num_atoms, model.config.length)
+        noise_shape = (td.shape[0], model.flow_rows, model.config.length)
         self.policy.reset()
-        chunk = self.policy.predict_action_chunk(batch, noise=chunk_noise(td, shape, self.noise_key))
+        chunk = self.policy.predict_action_chunk(batch, noise=chunk_noise(td, noise_shape, self.noise_key))
         events = torch.zeros(shape)
         owned = torch.zeros(shape)
         for row, row_events in enumerate(self.policy.last_events):
