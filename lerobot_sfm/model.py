@@ -151,7 +151,9 @@ class SFMModelConfig:
             a blend of two placement matrices is no chain and the nearest-chain decoding guesses.
             The joint, conditional form of :class:`lerobot_sfm.sequence.ChainSequenceFlow`;
             ``Psi(R_flow)`` prices the chain of the logits' argmax (a constant: it trains the atoms
-            only). Default ``"placement"``.
+            only). Measured (``docs/benchmarks.md``): on B1 its chunks are four times closer to the
+            demonstrations offline, it trains in half the time, and it closes the loop level with the
+            placement flow, not better; hence off. Default ``"placement"``.
         residual: add a small learned correction to the synthesis (METHOD's precision lever; off
             by default, so that every generated step is an atom's column verbatim).
         context_probe: weight of an auxiliary loss in training only: a linear read-out of the context

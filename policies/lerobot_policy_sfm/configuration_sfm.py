@@ -143,7 +143,9 @@ class SFMConfig(PreTrainedConfig):
             ``M x chunk_size`` onset matrix (METHOD's); ``"sequence"`` (needs ``placement="tiling"``),
             the tiling's chain of the chunk written as its atom ids, one per slot, trained by
             cross-entropy, so every sample is a legal chain with no nearest-chain decoding (the
-            ``decode_*`` options are then refused). Default ``"placement"``.
+            ``decode_*`` options are then refused). On B1 (three trainings, ``docs/benchmarks.md``)
+            it trains in half the time and closes the loop level with the placement flow. Default
+            ``"placement"``.
         residual: add a small learned correction (context-conditioned conv net) to the composed
             chunk, for precision finer than the atoms; the events stay readable in ``last_events``.
             Default False (the chunk is the atoms' columns verbatim).
