@@ -153,7 +153,9 @@ class SFMModelConfig:
             ``Psi(R_flow)`` prices the chain of the logits' argmax (a constant: it trains the atoms
             only). Measured (``docs/benchmarks.md``): on B1 its chunks are four times closer to the
             demonstrations offline, it trains in half the time, and it closes the loop level with the
-            placement flow, not better; hence off. Default ``"placement"``.
+            placement flow, not better; on B2 (five scenes, untuned) it forecasts closer than the
+            encoder's placement flow in every scene. Off by default: METHOD's flow is the
+            placement's. Default ``"placement"``.
         residual: add a small learned correction to the synthesis (METHOD's precision lever; off
             by default, so that every generated step is an atom's column verbatim).
         context_probe: weight of an auxiliary loss in training only: a linear read-out of the context
