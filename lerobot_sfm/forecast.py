@@ -541,7 +541,7 @@ class Forecaster:
         there; ``fixed_noise`` takes sfm on to 0.301/0.515 (ZARA1, ZARA2 and UNIV better, ETH and
         HOTEL a little worse) and dense from 0.283/0.513 to 0.253/0.436 (better on every scene).
         """
-        if getattr(self.config, "flow_space", "placement") == "sequence":
+        if self.method == "sfm" and self.config.flow_space == "sequence":
             raise ValueError(
                 "tune_best_of pulls the sampled events by their straight-through gradients, and a "
                 "flow_space='sequence' sampler's chain is an argmax of atom ids, which passes none: "
