@@ -541,11 +541,11 @@ class Forecaster:
         there; ``fixed_noise`` takes sfm on to 0.301/0.515 (ZARA1, ZARA2 and UNIV better, ETH and
         HOTEL a little worse) and dense from 0.283/0.513 to 0.253/0.436 (better on every scene).
         """
-        if self.method == "sfm" and self.config.flow_space == "sequence":
+        if self.method == "sfm" and self.config.placement == "tiling":  # refused before anything changes
             raise ValueError(
-                "tune_best_of pulls the sampled events by their straight-through gradients, and a "
-                "flow_space='sequence' sampler's chain is an argmax of atom ids, which passes none: "
-                "tune a placement flow (flow_space='placement') or forecast with this one untuned"
+                "tune_best_of pulls the sampled events by their straight-through gradients, and the "
+                "tiling's chain (a placement flow's decoded chain, a sequence flow's argmax of atom ids) "
+                "passes none: tune a model with placement='encoder', or forecast with this one untuned"
             )
         if self.scale is None:
             raise ValueError("tune_best_of tunes a fitted sampler: call fit() first")

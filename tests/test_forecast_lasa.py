@@ -412,9 +412,10 @@ def test_best_of_k_tuning_keeps_sfms_dictionary_and_checks_its_input(lasa_window
         Forecaster(2, 8, 12, method="dense", dim=16, depth=1).tune_best_of(train, steps=1)
     with pytest.raises(ValueError, match="reads no neighbours"):
         f.tune_best_of(train, steps=1, neighbours=around(train))
-    sequence = Forecaster(2, 8, 12, placement="tiling", flow_space="sequence", dim=16, depth=1)
-    with pytest.raises(ValueError, match="passes none"):  # no gradient would reach its flow
-        sequence.tune_best_of(train, steps=1)
+    for space in ("placement", "sequence"):  # no gradient would reach the flow through a tiling's chain
+        tiling = Forecaster(2, 8, 12, placement="tiling", flow_space=space, dim=16, depth=1)
+        with pytest.raises(ValueError, match="passes none"):
+            tiling.tune_best_of(train, steps=1)
 
 
 def test_best_of_k_tuning_per_pace_weighs_each_miss_by_the_walkers_own_pace(lasa_windows):
