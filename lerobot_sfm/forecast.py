@@ -522,7 +522,8 @@ class Forecaster:
         objective of the best-of-``k`` metric itself, where flow matching fits the distribution.
         sfm's dictionary and placement encoder stay as fitted (every forecast is still a
         composition of the same atoms): the flow learns, through the thresholded events'
-        straight-through gradients, where to place them, and the residual correction what to add.
+        straight-through gradients (a sequence flow's through its slots' atom probabilities),
+        where to place them, and the residual correction what to add.
         ``sample_steps`` becomes the config's, so :meth:`predict` samples as tuned. ``rotate``
         turns every window (and its neighbours) about its anchor by a random angle, as in :meth:`fit`.
         ``per_pace`` (with ``pace``) measures each window's distances in units of its walker's own
@@ -541,11 +542,15 @@ class Forecaster:
         there; ``fixed_noise`` takes sfm on to 0.301/0.515 (ZARA1, ZARA2 and UNIV better, ETH and
         HOTEL a little worse) and dense from 0.283/0.513 to 0.253/0.436 (better on every scene).
         """
-        if self.method == "sfm" and self.config.placement == "tiling":  # refused before anything changes
+        c = self.config
+        if (
+            self.method == "sfm" and c.placement == "tiling" and c.flow_space != "sequence"
+        ):  # refused before anything changes
             raise ValueError(
-                "tune_best_of pulls the sampled events by their straight-through gradients, and the "
-                "tiling's chain (a placement flow's decoded chain, a sequence flow's argmax of atom ids) "
-                "passes none: tune a model with placement='encoder', or forecast with this one untuned"
+                "tune_best_of pulls the sampled events by their straight-through gradients, and a "
+                "placement flow's tiling chain (a discrete search for the chain nearest its endpoint) "
+                "passes none: tune a model with placement='encoder' or flow_space='sequence', or "
+                "forecast with this one untuned"
             )
         if self.scale is None:
             raise ValueError("tune_best_of tunes a fitted sampler: call fit() first")

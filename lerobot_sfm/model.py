@@ -55,6 +55,7 @@ from .placement import (
     sequence_points,
     straight_through_bernoulli,
     straight_through_categorical,
+    straight_through_sequence,
     synthesize,
     tile,
     with_no_onset,
@@ -879,15 +880,17 @@ class SFMModel(nn.Module):
         placements fix the slots of the events that start in the known columns
         (:meth:`known_sequence`), so a prefix's chain stays and the flow continues it.
 
-        ``grad`` keeps the gradients (the tiling's chain has none): the thresholded events pass
-        them straight through to the flow (:func:`lerobot_sfm.placement.binarize`), for training
-        on the samples themselves (best-of-K tuning).
+        ``grad`` keeps the gradients (a placement flow's tiling chain, a discrete search, has none):
+        the thresholded events pass them straight through to the flow
+        (:func:`lerobot_sfm.placement.binarize`; a sequence flow's argmax chain through its slots'
+        probabilities, :func:`lerobot_sfm.placement.straight_through_sequence`), for training on
+        the samples themselves (best-of-K tuning).
         """
         with torch.set_grad_enabled(grad):
-            if grad and self.config.placement == "tiling":
+            if grad and self.config.placement == "tiling" and self.config.flow_space != "sequence":
                 raise ValueError(
                     "the tiling's chain is a discrete search with no gradient: grad=True needs "
-                    "placement='encoder' (or 'table')"
+                    "placement='encoder' (or 'table'), or flow_space='sequence'"
                 )
             if start_weight < 0 or continuity < 0 or target_weight < 0:
                 raise ValueError(
@@ -914,7 +917,8 @@ class SFMModel(nn.Module):
                     options = {**options, **self.known_sequence(options["known"], options["known_mask"])}
                 with self.dictionary.frozen():
                     z1, inside = sample_flow(self, self.flow_rows, cond, num_samples, **options)
-                    return self.sequence_events(z1) * inside  # the chain up to each valid_len
+                    events = straight_through_sequence(self.sequence_events(z1), z1)
+                    return events * inside  # the chain up to each valid_len
             if self.config.placement != "tiling":
                 with self.dictionary.frozen():  # the atoms do not change between network steps
                     z1, onsets = sample_flow(self, self.dictionary.num_atoms, cond, num_samples, **options)

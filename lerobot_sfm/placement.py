@@ -315,6 +315,22 @@ def sequence_chain(ids: Tensor, widths: Tensor, length: int) -> Tensor:
     return events
 
 
+def straight_through_sequence(events: Tensor, points: Tensor) -> Tensor:
+    """Chains ``events`` ``(B, M, L)`` decoded from a sequence flow's points ``(B, M + 1, S)`` (the
+    :func:`sequence_chain` of their argmax), with the categorical straight-through gradient: the
+    ``s``-th event's onset column reads as slot ``s``'s atom probabilities ``(points + 1) / 2`` (the
+    softmax itself where the last Euler step lands on :func:`sequence_endpoint`), so a gradient on
+    another atom at that onset says "start this atom here instead" and reaches the flow. The
+    forward value is exactly ``events``; the atoms after a changed one keep their onsets in the
+    gradient (a changed width would move them), the estimator's approximation."""
+    m = events.shape[1]
+    onset = events.sum(1)  # (B, L): 1 where an event starts, in slot order
+    slot = (onset.cumsum(-1) - 1).clamp(min=0).long()
+    prob = ((points[:, :m] + 1) / 2).clamp(0, 1)
+    soft = prob.gather(2, slot[:, None].expand(-1, m, -1)) * onset[:, None]
+    return events + (soft - soft.detach())
+
+
 def bigram_costs(counts: Tensor, smoothing: float = 1.0) -> Tensor:
     """``(M, M)`` ``-log P(j' | j)`` in nats, ``P`` the bigram frequencies ``counts`` with ``smoothing``
     added to every pair (so a pair never seen costs much, not infinitely much): as

@@ -398,24 +398,29 @@ def test_fixed_source_draws_start_every_window_and_scale_with_the_temperature(la
 
 def test_best_of_k_tuning_keeps_sfms_dictionary_and_checks_its_input(lasa_windows):
     train, test = lasa_windows
-    f = tiny_fitted(train, "sfm", residual=True)
-    atoms = {k: v.clone() for k, v in f.model.dictionary.state_dict().items()}
-    flow = f.model.velocity.head.weight.clone()
-    f.tune_best_of(train, steps=3, k=3, batch_size=4, lr=1e-2, sample_steps=2, rotate=True, progress=False)
-    for k, v in f.model.dictionary.state_dict().items():
-        assert torch.equal(v, atoms[k]), k  # every forecast is still a composition of the fitted atoms
-    assert all(p.requires_grad for p in f.model.dictionary.parameters())  # given back for fit()
-    assert not torch.equal(f.model.velocity.head.weight, flow)  # the flow learned through the events
+    # a placement flow learns through its thresholded events, a sequence flow through its slots' softmax
+    for space in ({}, {"placement": "tiling", "flow_space": "sequence"}):
+        f = tiny_fitted(train, "sfm", residual=True, **space)
+        atoms = {k: v.clone() for k, v in f.model.dictionary.state_dict().items()}
+        flow = f.model.velocity.head.weight.clone()
+        f.tune_best_of(
+            train, steps=3, k=3, batch_size=4, lr=1e-2, sample_steps=2, rotate=True, progress=False
+        )
+        for k, v in f.model.dictionary.state_dict().items():
+            assert torch.equal(v, atoms[k]), k  # every forecast is still a composition of the fitted atoms
+        assert all(p.requires_grad for p in f.model.dictionary.parameters())  # given back for fit()
+        assert not torch.equal(f.model.velocity.head.weight, flow), (
+            space
+        )  # the flow learned through the events
     with pytest.raises(ValueError, match="k must be >= 2"):
         f.tune_best_of(train, steps=1, k=1)
     with pytest.raises(ValueError, match="call fit"):
         Forecaster(2, 8, 12, method="dense", dim=16, depth=1).tune_best_of(train, steps=1)
     with pytest.raises(ValueError, match="reads no neighbours"):
         f.tune_best_of(train, steps=1, neighbours=around(train))
-    for space in ("placement", "sequence"):  # no gradient would reach the flow through a tiling's chain
-        tiling = Forecaster(2, 8, 12, placement="tiling", flow_space=space, dim=16, depth=1)
-        with pytest.raises(ValueError, match="passes none"):
-            tiling.tune_best_of(train, steps=1)
+    tiling = Forecaster(2, 8, 12, placement="tiling", dim=16, depth=1)  # its chain is a search: no gradient
+    with pytest.raises(ValueError, match="passes none"):
+        tiling.tune_best_of(train, steps=1)
 
 
 def test_best_of_k_tuning_per_pace_weighs_each_miss_by_the_walkers_own_pace(lasa_windows):

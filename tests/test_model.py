@@ -116,6 +116,7 @@ def test_samples_with_gradients_are_the_same_samples_and_reach_the_flow():
     _, cond = batch(3)
     for model, rows in (
         (small_model().eval(), 8),
+        (small_model(placement="tiling", flow_space="sequence").eval(), 9),  # through its slots' softmax
         (DenseFlowModel(DenseFlowConfig(2, 16, cond_dim=4, dim=32, depth=1, heads=2)).eval(), 2),
     ):
         noise = torch.randn(6, rows, 16)
@@ -126,8 +127,32 @@ def test_samples_with_gradients_are_the_same_samples_and_reach_the_flow():
         tracked.pow(2).sum().backward()
         head = model.velocity.head.weight.grad  # zero-initialised, so only a real gradient moves it
         assert head is not None and head.abs().sum() > 0
-    with pytest.raises(ValueError, match="grad=True needs placement='encoder'"):
+    with pytest.raises(ValueError, match="grad=True needs placement='encoder'"):  # a placement flow's tiling
         small_model(placement="tiling").eval().generate(cond, 2, steps=3, grad=True)
+
+
+def test_sequence_chain_straight_through_reads_each_onset_as_its_slots_atom_probabilities():
+    """Forward: the chain exactly. Backward: the gradient on atom ``j`` at the ``s``-th onset is
+    what slot ``s``'s probability of ``j`` receives; columns with no onset pass nothing."""
+    from lerobot_sfm.placement import sequence_chain, straight_through_sequence
+
+    widths = torch.tensor([2.0, 3.0, 1.0])
+    points = torch.tensor(
+        [[[0.8, -1.0, -1.0, 0.1], [-0.9, 0.6, -1.0, 0.0], [-0.9, -0.8, 1.0, 0.2], [-1.0, -1.0, -1.0, -0.3]]],
+        requires_grad=True,
+    )  # (1, M + 1 = 4, S = 4)
+    events = sequence_chain(points[:, :3].argmax(1), widths, 6)  # atoms 0, 1, 2 at steps 0, 2, 5
+    assert events.nonzero().tolist() == [[0, 0, 0], [0, 1, 2], [0, 2, 5]]
+    st = straight_through_sequence(events, points)
+    torch.testing.assert_close(st.detach(), events)
+    upstream = torch.randn(1, 3, 6)
+    (st * upstream).sum().backward()
+    expected = torch.zeros(1, 4, 4)
+    for s, k in enumerate(
+        (0, 2, 5)
+    ):  # slot s's event starts at step k; prob = (points + 1) / 2 inside (0, 1)
+        expected[0, :3, s] = upstream[0, :, k] / 2
+    torch.testing.assert_close(points.grad, expected)
 
 
 def test_guidance_costs_two_network_calls_a_step_and_follows_its_formula():
