@@ -23,6 +23,7 @@ from .dense import DenseFlowConfig, DenseFlowModel
 from .frames import check_frame, frame_scale, from_frame, heading_angle, pace, rotate_plane, to_frame
 from .metrics import ade, fde, repeated_samples
 from .model import SFMModel, SFMModelConfig, check_finite
+from .placement import SEQUENCE_GRADIENTS
 from .train import diverged, fit
 
 METHODS = ("sfm", "dense")
@@ -509,6 +510,7 @@ class Forecaster:
         neighbours: Tensor | None = None,
         per_pace: bool = False,
         fixed_noise: bool = False,
+        sequence_gradient: str | None = None,
     ) -> list[dict[str, float]]:
         """After :meth:`fit`: train the sampler on its own best of ``k`` draws (physical windows
         ``(N, C, T_obs + T_pred)``).
@@ -535,12 +537,17 @@ class Forecaster:
         out the futures between them, as the ``k`` heads of LED's initializer do, where fresh
         draws at every step only let it learn a spread that covers well on average. Without it, a
         sampler tuned on fixed draws before goes on with them.
+        ``sequence_gradient`` (a sequence flow's; default the config's) says how its chain passes
+        the gradient (``SFMModelConfig.sequence_gradient``), and becomes the config's.
 
         Measured on B2 (``docs/benchmarks.md``, 600 steps at lr 2e-4 after the pace table's fits):
         sfm's average falls from 0.341/0.587 to 0.313/0.542 m (ETH, UNIV and ZARA1 better, HOTEL
         and ZARA2 slightly worse, and dense's rows move the same way); ``per_pace`` changes nothing
         there; ``fixed_noise`` takes sfm on to 0.301/0.515 (ZARA1, ZARA2 and UNIV better, ETH and
         HOTEL a little worse) and dense from 0.283/0.513 to 0.253/0.436 (better on every scene).
+        A sequence flow with ``fixed_noise`` goes the other way, 0.305/0.495 to 0.318/0.543 (ETH
+        and HOTEL worse, the rest within 5 %): its straight-through slots ignore that another atom's
+        length moves every later onset.
         """
         c = self.config
         if (
@@ -559,6 +566,14 @@ class Forecaster:
         self._check(windows, self.obs_len + self.pred_len, "training windows")
         if sample_steps is not None and sample_steps < 1:
             raise ValueError(f"sample_steps must be >= 1, got {sample_steps}")
+        if sequence_gradient is not None and (self.method != "sfm" or c.flow_space != "sequence"):
+            raise ValueError(
+                "sequence_gradient is how a sequence flow's chain passes gradients: leave it unset"
+            )
+        if sequence_gradient is not None and sequence_gradient not in SEQUENCE_GRADIENTS:
+            raise ValueError(
+                f"sequence_gradient must be one of {SEQUENCE_GRADIENTS}, got {sequence_gradient!r}"
+            )
         if rotate and self.config.channels < 2:
             raise ValueError(f"rotate needs at least 2 coordinates (a plane), got {self.config.channels}")
         if per_pace and not self.pace:
@@ -573,6 +588,8 @@ class Forecaster:
         self.neighbour_frame(first, windows[:1, :, : self.obs_len])  # the same errors as predict's
         if sample_steps is not None:  # set once the input is known to be good: a refused call changes nothing
             self.config.sample_steps = sample_steps
+        if sequence_gradient is not None:
+            self.config.sequence_gradient = sequence_gradient
         if fixed_noise:
             bank = torch.Generator().manual_seed(seed + 3)
             self.noise_bank = torch.randn(k, self.source_rows, self.config.length, generator=bank)

@@ -37,6 +37,7 @@ from .flow import (
     shift_time,
 )
 from .placement import (
+    SEQUENCE_GRADIENTS,
     Event,
     PlacementEncoder,
     PlacementTable,
@@ -157,6 +158,11 @@ class SFMModelConfig:
             placement flow, not better; on B2 (five scenes, untuned) it forecasts closer than the
             encoder's placement flow in every scene. Off by default: METHOD's flow is the
             placement's. Default ``"placement"``.
+        sequence_gradient: how a sequence flow's sampled chain passes gradients (``generate(grad=True)``,
+            best-of-K tuning; the chain itself is the same): ``"slots"``, each onset reads as its slot's
+            atom probabilities; ``"chain"``, as the chain's expected onsets under those probabilities,
+            so another atom's width moves every later onset
+            (:func:`lerobot_sfm.placement.straight_through_sequence`). Default ``"slots"``.
         residual: add a small learned correction to the synthesis (METHOD's precision lever; off
             by default, so that every generated step is an atom's column verbatim).
         context_probe: weight of an auxiliary loss in training only: a linear read-out of the context
@@ -204,6 +210,7 @@ class SFMModelConfig:
     context_token: bool = False
     flow_output: str = "velocity"
     flow_space: str = "placement"
+    sequence_gradient: str = "slots"
     residual: bool = False
     context_probe: float = 0.0
     context_hint: bool = False
@@ -243,6 +250,10 @@ class SFMModelConfig:
                 "use 'euler'"
             )
         check_flow_space(self)
+        if self.sequence_gradient not in SEQUENCE_GRADIENTS:
+            raise ValueError(
+                f"sequence_gradient must be one of {SEQUENCE_GRADIENTS}, got {self.sequence_gradient!r}"
+            )
         if self.context_probe < 0:
             raise ValueError(f"context_probe must be >= 0 (0: no read-out), got {self.context_probe}")
         if self.context_probe and self.cond_dim == 0:
@@ -917,7 +928,12 @@ class SFMModel(nn.Module):
                     options = {**options, **self.known_sequence(options["known"], options["known_mask"])}
                 with self.dictionary.frozen():
                     z1, inside = sample_flow(self, self.flow_rows, cond, num_samples, **options)
-                    events = straight_through_sequence(self.sequence_events(z1), z1)
+                    events = straight_through_sequence(
+                        self.sequence_events(z1),
+                        z1,
+                        self.dictionary.integer_widths(),
+                        self.config.sequence_gradient,
+                    )
                     return events * inside  # the chain up to each valid_len
             if self.config.placement != "tiling":
                 with self.dictionary.frozen():  # the atoms do not change between network steps

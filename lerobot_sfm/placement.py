@@ -25,6 +25,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+SEQUENCE_GRADIENTS = ("slots", "chain")
+
 
 def straight_through_bernoulli(logits: Tensor, sample: bool = True, generator=None) -> Tensor:
     """Binary onsets from logits with the straight-through estimator.
@@ -315,19 +317,60 @@ def sequence_chain(ids: Tensor, widths: Tensor, length: int) -> Tensor:
     return events
 
 
-def straight_through_sequence(events: Tensor, points: Tensor) -> Tensor:
+def sequence_onsets(prob: Tensor, widths: Tensor, length: int) -> Tensor:
+    """``(B, M, L = length)``: the probability that atom ``j`` starts at step ``k`` when every slot's
+    atom is drawn on its own from ``prob`` ``(B, M + 1, S)`` or ``(B, M, S)`` (row ``M``: no atom,
+    which the chain skips) and the chain is laid out as :func:`sequence_chain` lays it: each atom
+    starts where the one before it ends. The expectation of :func:`sequence_chain`'s events under
+    those draws, differentiable in ``prob``, so that another atom in one slot moves every later
+    slot's onset."""
+    m = widths.shape[0]
+    w = widths.detach().round().long().clamp(min=1)
+    b, _, slots = prob.shape
+    start = torch.zeros(b, length, dtype=prob.dtype, device=prob.device)  # where slot s starts
+    start[:, 0] = 1.0
+    onsets = prob.new_zeros(b, m, length)
+    for s in range(slots):
+        p = prob[:, :m, s]
+        onsets = onsets + p[:, :, None] * start[:, None]
+        nxt = (
+            prob[:, m:, s].sum(1, keepdim=True) * start
+        )  # "no atom" leaves the onset; past the end drops out
+        for width in w.unique().tolist():
+            if width < length:
+                moved = p[:, w == width].sum(1, keepdim=True) * start[:, : length - width]
+                nxt = nxt + F.pad(moved, (width, 0))
+        start = nxt
+    return onsets
+
+
+def straight_through_sequence(
+    events: Tensor, points: Tensor, widths: Tensor | None = None, gradient: str = "slots"
+) -> Tensor:
     """Chains ``events`` ``(B, M, L)`` decoded from a sequence flow's points ``(B, M + 1, S)`` (the
-    :func:`sequence_chain` of their argmax), with the categorical straight-through gradient: the
-    ``s``-th event's onset column reads as slot ``s``'s atom probabilities ``(points + 1) / 2`` (the
-    softmax itself where the last Euler step lands on :func:`sequence_endpoint`), so a gradient on
-    another atom at that onset says "start this atom here instead" and reaches the flow. The
-    forward value is exactly ``events``; the atoms after a changed one keep their onsets in the
-    gradient (a changed width would move them), the estimator's approximation."""
+    :func:`sequence_chain` of their argmax) with a straight-through gradient through the slots'
+    atom probabilities ``(points + 1) / 2`` (the softmax itself where the last Euler step lands on
+    :func:`sequence_endpoint`). The forward value is exactly ``events``. ``gradient``:
+
+    - ``"slots"``: the ``s``-th event's onset column reads as slot ``s``'s probabilities, so a
+      gradient on another atom at that onset says "start this atom here instead"; the atoms after
+      a changed one keep their onsets (a changed width would move them), the approximation.
+    - ``"chain"`` (needs ``widths``): the events read as :func:`sequence_onsets`, the chain's
+      expected onsets under the slots' draws, so the gradient also sees that another atom's width
+      moves every later onset."""
     m = events.shape[1]
-    onset = events.sum(1)  # (B, L): 1 where an event starts, in slot order
-    slot = (onset.cumsum(-1) - 1).clamp(min=0).long()
-    prob = ((points[:, :m] + 1) / 2).clamp(0, 1)
-    soft = prob.gather(2, slot[:, None].expand(-1, m, -1)) * onset[:, None]
+    prob = ((points[:, : m + 1] + 1) / 2).clamp(0, 1)
+    if gradient == "chain":
+        if widths is None:
+            raise ValueError("gradient='chain' lays the slots out by the atoms' widths: pass widths")
+        atoms = prob[:, :m] / prob[:, :m].sum(1, keepdim=True).clamp(min=1e-6)  # the argmax skips "none"
+        soft = sequence_onsets(atoms, widths, events.shape[-1])
+    elif gradient == "slots":
+        onset = events.sum(1)  # (B, L): 1 where an event starts, in slot order
+        slot = (onset.cumsum(-1) - 1).clamp(min=0).long()
+        soft = prob[:, :m].gather(2, slot[:, None].expand(-1, m, -1)) * onset[:, None]
+    else:
+        raise ValueError(f"gradient must be one of {SEQUENCE_GRADIENTS}, got {gradient!r}")
     return events + (soft - soft.detach())
 
 

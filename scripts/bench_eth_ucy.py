@@ -42,6 +42,7 @@ from tqdm.auto import tqdm
 from lerobot_sfm.forecast import KEEP, PACE_FLOOR, Forecaster, constant_velocity
 from lerobot_sfm.frames import pace
 from lerobot_sfm.metrics import distinct_samples, fde_ade_ratio, min_ade, min_fde
+from lerobot_sfm.placement import SEQUENCE_GRADIENTS
 from lerobot_sfm.train import loss_rise
 
 REPO = Path(__file__).resolve().parents[1]
@@ -81,6 +82,13 @@ def add_common_args(p: argparse.ArgumentParser, default_steps: int = 3000) -> No
         type=int,
         default=2,
         help="Euler steps of the tuned sampler (it then samples with them at evaluation too)",
+    )
+    p.add_argument(
+        "--tune-sequence-gradient",
+        choices=SEQUENCE_GRADIENTS,
+        default=None,
+        help="with --flow-space sequence: how the sampled chain passes the tuning's gradient "
+        "(SFMModelConfig.sequence_gradient; default its 'slots')",
     )
     p.add_argument("--tune-batch-size", type=int, default=32, help="windows per step of --tune-steps")
     p.add_argument(
@@ -263,6 +271,8 @@ def settings(args: argparse.Namespace) -> dict:
             cfg["tune"]["per_pace"] = True
         if args.tune_fixed_noise:  # as above
             cfg["tune"]["fixed_noise"] = True
+        if args.tune_sequence_gradient:  # as above
+            cfg["tune"]["sequence_gradient"] = args.tune_sequence_gradient
     return cfg
 
 
@@ -628,6 +638,7 @@ def fitted_forecaster(
         neighbours=around.get("train"),
         per_pace=tune.get("per_pace", False),
         fixed_noise=tune.get("fixed_noise", False),
+        sequence_gradient=tune.get("sequence_gradient"),
     )
     window = min(100, len(history))
     fitted = {

@@ -399,13 +399,24 @@ def test_fixed_source_draws_start_every_window_and_scale_with_the_temperature(la
 def test_best_of_k_tuning_keeps_sfms_dictionary_and_checks_its_input(lasa_windows):
     train, test = lasa_windows
     # a placement flow learns through its thresholded events, a sequence flow through its slots' softmax
-    for space in ({}, {"placement": "tiling", "flow_space": "sequence"}):
+    # (its slots read one by one, or as the chain's expected onsets)
+    sequence = {"placement": "tiling", "flow_space": "sequence"}
+    for space, gradient in (({}, None), (sequence, None), (sequence, "chain")):
         f = tiny_fitted(train, "sfm", residual=True, **space)
         atoms = {k: v.clone() for k, v in f.model.dictionary.state_dict().items()}
         flow = f.model.velocity.head.weight.clone()
         f.tune_best_of(
-            train, steps=3, k=3, batch_size=4, lr=1e-2, sample_steps=2, rotate=True, progress=False
+            train,
+            steps=3,
+            k=3,
+            batch_size=4,
+            lr=1e-2,
+            sample_steps=2,
+            rotate=True,
+            progress=False,
+            sequence_gradient=gradient,
         )
+        assert f.config.sequence_gradient == (gradient or "slots")  # kept, as sample_steps is
         for k, v in f.model.dictionary.state_dict().items():
             assert torch.equal(v, atoms[k]), k  # every forecast is still a composition of the fitted atoms
         assert all(p.requires_grad for p in f.model.dictionary.parameters())  # given back for fit()
@@ -418,6 +429,10 @@ def test_best_of_k_tuning_keeps_sfms_dictionary_and_checks_its_input(lasa_window
         Forecaster(2, 8, 12, method="dense", dim=16, depth=1).tune_best_of(train, steps=1)
     with pytest.raises(ValueError, match="reads no neighbours"):
         f.tune_best_of(train, steps=1, neighbours=around(train))
+    with pytest.raises(ValueError, match="must be one of"):
+        f.tune_best_of(train, steps=1, sequence_gradient="onsets")
+    with pytest.raises(ValueError, match="leave it unset"):  # a placement flow has no slots
+        tiny_fitted(train, "sfm").tune_best_of(train, steps=1, sequence_gradient="chain")
     tiling = Forecaster(2, 8, 12, placement="tiling", dim=16, depth=1)  # its chain is a search: no gradient
     with pytest.raises(ValueError, match="passes none"):
         tiling.tune_best_of(train, steps=1)

@@ -155,6 +155,52 @@ def test_sequence_chain_straight_through_reads_each_onset_as_its_slots_atom_prob
     torch.testing.assert_close(points.grad, expected)
 
 
+def test_sequence_onsets_are_the_chains_expected_events_and_move_later_onsets():
+    """One-hot slots give the chain itself; soft slots give the mean of the chains of independent
+    draws (Monte Carlo), "no atom" skipped as :func:`sequence_chain` skips it; and the gradient of
+    a later onset reaches an earlier slot's choice of width."""
+    from lerobot_sfm.placement import sequence_chain, sequence_onsets, sequence_points
+
+    widths = torch.tensor([2.0, 3.0, 1.0])
+    ids = torch.tensor([[0, 1, 2, 3, 0, 0], [2, 2, 2, 2, 2, 2], [1, 3, 1, 0, 0, 0]])
+    one_hot = (sequence_points(ids, 3) + 1) / 2
+    assert torch.equal(sequence_onsets(one_hot, widths, 6), sequence_chain(ids, widths, 6))
+    prob = torch.randn(2, 4, 6, generator=torch.Generator().manual_seed(0)).softmax(1)
+    torch.manual_seed(0)
+    draws = torch.distributions.Categorical(probs=prob.transpose(1, 2)).sample((4000,))
+    mean = torch.stack([sequence_chain(d, widths, 6) for d in draws]).mean(0)
+    torch.testing.assert_close(sequence_onsets(prob, widths, 6), mean, atol=0.04, rtol=0)
+    # slot 0 picks atom 0 (2 wide) or atom 1 (3 wide): slot 1's atom 2 starts at step 2 or 3
+    p = torch.zeros(1, 3, 2)
+    p[0, :2, 0], p[0, 2, 1] = torch.tensor([0.5, 0.5]), 1.0
+    p.requires_grad_(True)
+    onsets = sequence_onsets(p, widths, 6)
+    assert onsets[0, 2, 2].item() == onsets[0, 2, 3].item() == 0.5
+    onsets[0, 2, 3].backward()
+    assert p.grad[0, 1, 0] == 1.0 and p.grad[0, 0, 0] == 0.0  # a 3-wide first atom puts it at step 3
+
+
+def test_sequence_chain_gradient_through_expected_onsets_keeps_the_chain_and_needs_widths():
+    from lerobot_sfm.placement import sequence_chain, sequence_onsets, straight_through_sequence
+
+    widths = torch.tensor([2.0, 3.0, 1.0])
+    points = torch.randn(2, 4, 6, generator=torch.Generator().manual_seed(1)).tanh().requires_grad_(True)
+    events = sequence_chain(points[:, :3].argmax(1), widths, 6)
+    st = straight_through_sequence(events, points, widths, "chain")
+    torch.testing.assert_close(st.detach(), events)
+    upstream = torch.randn(2, 3, 6)
+    (st * upstream).sum().backward()
+    atoms = ((points + 1) / 2).clamp(0, 1)[:, :3].detach().requires_grad_(True)
+    expected = sequence_onsets(atoms / atoms.sum(1, keepdim=True), widths, 6)
+    (expected * upstream).sum().backward()
+    torch.testing.assert_close(points.grad[:, :3], atoms.grad / 2)  # d prob / d points = 1/2 inside (0, 1)
+    assert torch.equal(points.grad[:, 3], torch.zeros(2, 6))  # "no atom": the argmax never picks it
+    with pytest.raises(ValueError, match="pass widths"):
+        straight_through_sequence(events, points, gradient="chain")
+    with pytest.raises(ValueError, match="must be one of"):
+        straight_through_sequence(events, points, widths, "onsets")
+
+
 def test_guidance_costs_two_network_calls_a_step_and_follows_its_formula():
     from lerobot_sfm.flow import guided
 
