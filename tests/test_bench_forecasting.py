@@ -429,6 +429,61 @@ def test_bench_rescores_saved_models_when_only_the_sampling_changes(shared_data,
     assert "re-scoring" not in printed[0]
 
 
+def test_rescore_gives_a_saved_models_row_again_and_scores_other_euler_steps(shared_data, tmp_path):
+    """scripts/rescore_eth_ucy.py at a row's guidance, temperature and steps gives the row's numbers
+    (the same windows and draws), and scores the same model with other Euler steps."""
+    root = ["--root", str(shared_data / "eth_ucy")]
+    result, _ = run_script(
+        "bench_eth_ucy.py", tmp_path / "b2", *root, "--scenes", "hotel", "--methods", "sfm", "dense"
+    )
+    for row in result["results"]:
+        model = tmp_path / "b2" / "models" / f"hotel__{row['method']}.pt"
+        cmd = [sys.executable, str(REPO / "scripts" / "rescore_eth_ucy.py"), *root, "--scene", "hotel"]
+        cmd += [
+            "--model",
+            str(model),
+            "--windows",
+            "4",
+            "--eval-batch",
+            "256",
+            "--out",
+            str(tmp_path / "r.json"),
+        ]
+        cmd += [
+            "--guidance",
+            str(row["guidance"]),
+            "--temperature",
+            str(row["temperature"]),
+            "--sample-steps",
+            "2",
+            "1",
+        ]
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120, cwd=REPO)
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        same, fewer = json.loads((tmp_path / "r.json").read_text())["rows"]  # --smoke trains 2-step samplers
+        assert (same["ade"], same["fde"]) == pytest.approx((row["ade"], row["fde"]), abs=1e-6), row["method"]
+        assert fewer["sample_steps"] == 1 and fewer["test_windows"] == 4
+        if (
+            row["method"] == "dense"
+        ):  # sfm's thresholded events may not move with one step fewer; dense's points do
+            assert fewer["ade"] != same["ade"]
+        assert f"| `{model}` | 1 | {row['guidance']} |" in proc.stdout
+    missing = subprocess.run(
+        [
+            sys.executable,
+            str(REPO / "scripts" / "rescore_eth_ucy.py"),
+            "--scene",
+            "eth",
+            "--model",
+            "nope.pt",
+        ],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+    )
+    assert missing.returncode != 0 and "no saved model at nope.pt" in missing.stderr
+
+
 def test_bench_tunes_the_saved_fit_on_its_best_of_k_without_fitting_again(shared_data, tmp_path):
     """--tune-steps starts from the model a run without it saved, and keeps the tuned one beside it."""
     out, args = tmp_path / "b2", ["--root", str(shared_data / "eth_ucy"), "--scenes", "eth", "--reuse"]
