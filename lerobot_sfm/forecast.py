@@ -546,8 +546,9 @@ class Forecaster:
         there; ``fixed_noise`` takes sfm on to 0.301/0.515 (ZARA1, ZARA2 and UNIV better, ETH and
         HOTEL a little worse) and dense from 0.283/0.513 to 0.253/0.436 (better on every scene).
         A sequence flow with ``fixed_noise`` goes the other way, 0.305/0.495 to 0.318/0.543 (ETH
-        and HOTEL worse, the rest within 5 %): its straight-through slots ignore that another atom's
-        length moves every later onset.
+        and HOTEL worse, the rest within 5 %), and ``sequence_gradient="chain"`` (which sees that
+        another atom's width moves every later onset) only narrows that: 2 % / 5 % closer than the
+        slots' on ETH, HOTEL and ZARA1, still further than untuned.
         """
         c = self.config
         if (

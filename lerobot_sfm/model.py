@@ -162,7 +162,9 @@ class SFMModelConfig:
             best-of-K tuning; the chain itself is the same): ``"slots"``, each onset reads as its slot's
             atom probabilities; ``"chain"``, as the chain's expected onsets under those probabilities,
             so another atom's width moves every later onset
-            (:func:`lerobot_sfm.placement.straight_through_sequence`). Default ``"slots"``.
+            (:func:`lerobot_sfm.placement.straight_through_sequence`). On B2's best-of-20 tuning
+            ``"chain"`` ends 2 % / 5 % closer than ``"slots"`` on three scenes, both further than
+            untuned. Default ``"slots"`` (the one B2's earlier tuned rows were made with).
         residual: add a small learned correction to the synthesis (METHOD's precision lever; off
             by default, so that every generated step is an atom's column verbatim).
         context_probe: weight of an auxiliary loss in training only: a linear read-out of the context
