@@ -930,12 +930,10 @@ class SFMModel(nn.Module):
                     options = {**options, **self.known_sequence(options["known"], options["known_mask"])}
                 with self.dictionary.frozen():
                     z1, inside = sample_flow(self, self.flow_rows, cond, num_samples, **options)
-                    events = straight_through_sequence(
-                        self.sequence_events(z1),
-                        z1,
-                        self.dictionary.integer_widths(),
-                        self.config.sequence_gradient,
-                    )
+                    events = self.sequence_events(z1)
+                    if grad:  # the chain's expected onsets cost a loop over the slots: only to train
+                        widths = self.dictionary.integer_widths()
+                        events = straight_through_sequence(events, z1, widths, self.config.sequence_gradient)
                     return events * inside  # the chain up to each valid_len
             if self.config.placement != "tiling":
                 with self.dictionary.frozen():  # the atoms do not change between network steps

@@ -333,9 +333,9 @@ def sequence_onsets(prob: Tensor, widths: Tensor, length: int) -> Tensor:
     for s in range(slots):
         p = prob[:, :m, s]
         onsets = onsets + p[:, :, None] * start[:, None]
-        nxt = (
-            prob[:, m:, s].sum(1, keepdim=True) * start
-        )  # "no atom" leaves the onset; past the end drops out
+        # "no atom" leaves the next slot's start where this one's is; an atom moves it by its
+        # width, and a start past the end drops out
+        nxt = prob[:, m:, s].sum(1, keepdim=True) * start
         for width in w.unique().tolist():
             if width < length:
                 moved = p[:, w == width].sum(1, keepdim=True) * start[:, : length - width]
