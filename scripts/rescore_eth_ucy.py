@@ -54,6 +54,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--windows", type=int, default=None, help="at most this many test windows (evenly spread)")
     p.add_argument("--out", type=Path, default=None, help="also write the rows as JSON here")
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--no-progress", action="store_true", help="no tqdm bars")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     for path in args.model:
@@ -89,6 +90,8 @@ def main(argv: list[str] | None = None) -> int:
                         args.eval_batch,
                         args.seed + 7,
                         g,
+                        not args.no_progress,
+                        f"{path.name}, {steps} steps, guidance {g}, temperature {t}",
                         temperature=t,
                         neighbours=near,
                     )

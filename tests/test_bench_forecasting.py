@@ -446,6 +446,7 @@ def test_rescore_gives_a_saved_models_row_again_and_scores_other_euler_steps(sha
             "4",
             "--eval-batch",
             "256",
+            "--no-progress",
             "--out",
             str(tmp_path / "r.json"),
         ]
