@@ -55,6 +55,14 @@ def distinct_samples(samples: Tensor, tol: float = 1e-4) -> Tensor:
     return (~repeated_samples(samples, tol)).sum(1)
 
 
+def endpoint_spread(samples: Tensor) -> Tensor:
+    """Mean distance of each row's K final positions from their centroid, ``(B, K, C, T)`` to ``(B,)``:
+    how widely a best-of-K set fans out at the horizon (0 when every sample ends at one point), in
+    the samples' units."""
+    end = samples[..., -1]
+    return (end - end.mean(1, keepdim=True)).norm(dim=-1).mean(1)
+
+
 def fde_ade_ratio(fde_value: float, ade_value: float) -> float:
     """FDE/ADE: near 1 when error does not pile up along the horizon, larger when it does."""
     return float(fde_value) / max(float(ade_value), 1e-12)

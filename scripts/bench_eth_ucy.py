@@ -41,7 +41,7 @@ from tqdm.auto import tqdm
 
 from lerobot_sfm.forecast import KEEP, PACE_FLOOR, Forecaster, constant_velocity
 from lerobot_sfm.frames import pace
-from lerobot_sfm.metrics import distinct_samples, fde_ade_ratio, min_ade, min_fde
+from lerobot_sfm.metrics import distinct_samples, endpoint_spread, fde_ade_ratio, min_ade, min_fde
 from lerobot_sfm.placement import SEQUENCE_GRADIENTS
 from lerobot_sfm.train import loss_rise
 
@@ -325,7 +325,8 @@ def best_of(
     keep: str = "representatives",
     neighbours: Tensor | None = None,
 ) -> tuple[Tensor, Tensor, Tensor]:
-    """Per-window minADE, minFDE and distinct forecasts ``(W,)`` of ``samples`` (:func:`distinct_samples`);
+    """Per-window minADE, minFDE, distinct forecasts (:func:`distinct_samples`) and the forecasts'
+    spread at the horizon (:func:`endpoint_spread`, metres) ``(W,)`` of ``samples``;
     ``None`` is constant velocity. ``neighbours``: the agents around each window, for a forecaster
     that reads them.
 
@@ -335,9 +336,10 @@ def best_of(
     observed, future = windows[..., :obs], windows[..., obs:]
     if forecaster is None:
         cv = constant_velocity(observed, future.shape[-1])[:, None]
-        return min_ade(cv, future), min_fde(cv, future), torch.ones(len(cv), dtype=torch.long)
+        one = torch.ones(len(cv), dtype=torch.long)
+        return min_ade(cv, future), min_fde(cv, future), one, endpoint_spread(cv)
     torch.manual_seed(seed)
-    ades, fdes, distinct = [], [], []
+    ades, fdes, distinct, spread = [], [], [], []
     for i in tqdm(range(0, len(windows), chunk), desc=desc, disable=not progress, dynamic_ncols=True):
         s = forecaster.predict(
             observed[i : i + chunk],
@@ -351,7 +353,8 @@ def best_of(
         ades.append(min_ade(s, future[i : i + chunk]))
         fdes.append(min_fde(s, future[i : i + chunk]))
         distinct.append(distinct_samples(s))
-    return torch.cat(ades), torch.cat(fdes), torch.cat(distinct)
+        spread.append(endpoint_spread(s))
+    return torch.cat(ades), torch.cat(fdes), torch.cat(distinct), torch.cat(spread)
 
 
 def run_method(
@@ -490,7 +493,7 @@ def evaluate_method(
     row: dict = {"method": label, "test_windows": len(test)}
     if method == "constant velocity":
         start = time.perf_counter()
-        a, f, n = best_of(None, test, obs, 1, args.eval_batch, args.seed)
+        a, f, n, spread = best_of(None, test, obs, 1, args.eval_batch, args.seed)
         row.update(train_s=0.0, eval_s=time.perf_counter() - start, guidance=None, samples=1)
     else:
         forecaster, fitted = fitted_forecaster(
@@ -527,7 +530,7 @@ def evaluate_method(
         else:
             guidance, temperature = grid[0]
         start = time.perf_counter()
-        a, f, n = best_of(
+        a, f, n, spread = best_of(
             forecaster,
             test,
             obs,
@@ -550,7 +553,12 @@ def evaluate_method(
             pool=args.pool,
             keep=args.keep if args.pool is not None else None,
         )
-    row.update(ade=float(a.mean()), fde=float(f.mean()), distinct=float(n.double().mean()))
+    row.update(
+        ade=float(a.mean()),
+        fde=float(f.mean()),
+        distinct=float(n.double().mean()),
+        spread_m=float(spread.mean()),  # how far the K forecasts fan out at the horizon
+    )
     if method == "sfm":  # how well the dictionary side says the test windows (it reads their future)
         a, f = forecaster.composition_errors(test)
         row.update(composition_ade=float(a.mean()), composition_fde=float(f.mean()))

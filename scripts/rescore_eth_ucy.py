@@ -2,7 +2,9 @@
 """Score forecasters saved by ``bench_eth_ucy.py`` (``<out>/models/*.pt``, fitted or ``.tuned.pt``)
 on one scene's test windows at the sampling settings given, with no validation pick and no
 training: every combination of ``--sample-steps`` (default: the model's own), ``--guidance`` and
-``--temperature`` is one row of best-of-``--samples`` minADE/minFDE.
+``--temperature`` is one row of best-of-``--samples`` minADE/minFDE and of how far the samples
+fan out at the horizon (``endpoint_spread``: mean distance of their final positions from their
+centroid, metres).
 
 The draws are seeded as ``bench_eth_ucy.py`` seeds its test evaluation (``--seed`` + 7, chunks of
 ``--eval-batch``), so a model scored at its row's guidance, temperature and steps gives that row's
@@ -82,7 +84,7 @@ def main(argv: list[str] | None = None) -> int:
             forecaster.config.sample_steps = steps
             for g in args.guidance:
                 for t in args.temperature:
-                    a, f, _ = best_of(
+                    a, f, _, spread = best_of(
                         forecaster,
                         windows,
                         OBS,
@@ -103,23 +105,24 @@ def main(argv: list[str] | None = None) -> int:
                             temperature=t,
                             ade=a.mean().item(),
                             fde=f.mean().item(),
+                            spread_m=spread.mean().item(),
                             test_windows=len(windows),
                         )
                     )
                     r = rows[-1]
                     print(
-                        f"{path}: {steps} steps, guidance {g}, temperature {t}: minADE {r['ade']:.3f}, minFDE {r['fde']:.3f}",
+                        f"{path}: {steps} steps, guidance {g}, temperature {t}: minADE {r['ade']:.3f}, minFDE {r['fde']:.3f}, spread {r['spread_m']:.3f}",
                         flush=True,
                     )
 
     lines = [
         f"{args.scene}, best-of-{args.samples} (m), {rows[0]['test_windows']} test windows",
         "",
-        "| model | Euler steps | guidance | temperature | minADE/minFDE |",
-        "|---|---|---|---|---|",
+        "| model | Euler steps | guidance | temperature | minADE/minFDE | spread at the horizon |",
+        "|---|---|---|---|---|---|",
     ]
     lines += [
-        f"| `{r['model']}` | {r['sample_steps']} | {r['guidance']} | {r['temperature']} | {r['ade']:.3f}/{r['fde']:.3f} |"
+        f"| `{r['model']}` | {r['sample_steps']} | {r['guidance']} | {r['temperature']} | {r['ade']:.3f}/{r['fde']:.3f} | {r['spread_m']:.3f} |"
         for r in rows
     ]
     print("\n".join(lines))

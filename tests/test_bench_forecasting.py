@@ -251,6 +251,7 @@ def test_bench_eth_ucy_smoke(shared_data, tmp_path):
     assert all(r["test_windows"] == 4 for r in result["results"])
     for r in result["results"]:  # distinct forecasts per window: 1 for constant velocity, at most K
         assert r["distinct"] == 1.0 if r["method"] == "constant velocity" else 1.0 <= r["distinct"] <= 20.0
+        assert r["spread_m"] == 0.0 if r["method"] == "constant velocity" else r["spread_m"] > 0.0
         assert r["mean_step_m"]["train"] > 0 and r["mean_step_m"]["test"] > 0
         if r["method"] == "sfm":  # the composition of each window's own placement, its future steps
             assert r["composition_ade"] > 0 and r["composition_fde"] > 0
@@ -462,7 +463,8 @@ def test_rescore_gives_a_saved_models_row_again_and_scores_other_euler_steps(sha
         proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120, cwd=REPO)
         assert proc.returncode == 0, proc.stderr[-3000:]
         same, fewer = json.loads((tmp_path / "r.json").read_text())["rows"]  # --smoke trains 2-step samplers
-        assert (same["ade"], same["fde"]) == pytest.approx((row["ade"], row["fde"]), abs=1e-6), row["method"]
+        again = (same["ade"], same["fde"], same["spread_m"])
+        assert again == pytest.approx((row["ade"], row["fde"], row["spread_m"]), abs=1e-6), row["method"]
         assert fewer["sample_steps"] == 1 and fewer["test_windows"] == 4
         if (
             row["method"] == "dense"

@@ -20,6 +20,7 @@ from lerobot_sfm.frames import (
 from lerobot_sfm.metrics import (
     ade,
     distinct_samples,
+    endpoint_spread,
     fde,
     fde_ade_ratio,
     histogram_edges,
@@ -55,6 +56,14 @@ def test_distinct_samples_counts_each_repeat_once():
     row1 = torch.stack([base[1, 0], base[1, 0], base[1, 0], base[1, 0], base[1, 0] + 0.1])  # 3 repeats
     assert distinct_samples(torch.stack([row0, row1])).tolist() == [3, 2]
     assert distinct_samples(torch.stack([row0, row1]), tol=1.0).tolist() == [3, 1]
+
+
+def test_endpoint_spread_is_the_mean_distance_of_the_final_positions_from_their_centroid():
+    paths = torch.zeros(2, 4, 2, 3)
+    paths[0, :, :, -1] = torch.tensor([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])  # a unit ring
+    paths[1, :, :, :-1] = torch.randn(4, 2, 2)  # apart before the horizon, one point at it
+    torch.testing.assert_close(endpoint_spread(paths), torch.tensor([1.0, 0.0]))
+    torch.testing.assert_close(endpoint_spread(3.0 * paths + 5.0), torch.tensor([3.0, 0.0]))  # metres scale
 
 
 def test_jsd_is_zero_for_equal_and_ln2_for_disjoint_histograms():
