@@ -324,7 +324,7 @@ def best_of(
     pool: int | None = None,
     keep: str = "representatives",
     neighbours: Tensor | None = None,
-) -> tuple[Tensor, Tensor, Tensor]:
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Per-window minADE, minFDE, distinct forecasts (:func:`distinct_samples`) and the forecasts'
     spread at the horizon (:func:`endpoint_spread`, metres) ``(W,)`` of ``samples``;
     ``None`` is constant velocity. ``neighbours``: the agents around each window, for a forecaster
