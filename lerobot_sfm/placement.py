@@ -330,16 +330,17 @@ def sequence_onsets(prob: Tensor, widths: Tensor, length: int) -> Tensor:
     start = torch.zeros(b, length, dtype=prob.dtype, device=prob.device)  # where slot s starts
     start[:, 0] = 1.0
     onsets = prob.new_zeros(b, m, length)
+    # the atoms of each width that still ends inside the window (the same for every slot)
+    groups = [(width, w == width) for width in w.unique().tolist() if width < length]
     for s in range(slots):
         p = prob[:, :m, s]
         onsets = onsets + p[:, :, None] * start[:, None]
         # "no atom" leaves the next slot's start where this one's is; an atom moves it by its
         # width, and a start past the end drops out
         nxt = prob[:, m:, s].sum(1, keepdim=True) * start
-        for width in w.unique().tolist():
-            if width < length:
-                moved = p[:, w == width].sum(1, keepdim=True) * start[:, : length - width]
-                nxt = nxt + F.pad(moved, (width, 0))
+        for width, atoms in groups:
+            moved = p[:, atoms].sum(1, keepdim=True) * start[:, : length - width]
+            nxt = nxt + F.pad(moved, (width, 0))
         start = nxt
     return onsets
 

@@ -97,19 +97,17 @@ def main(argv: list[str] | None = None) -> int:
                         temperature=t,
                         neighbours=near,
                     )
-                    rows.append(
-                        dict(
-                            model=str(path),
-                            sample_steps=steps,
-                            guidance=g,
-                            temperature=t,
-                            ade=a.mean().item(),
-                            fde=f.mean().item(),
-                            spread_m=spread.mean().item(),
-                            test_windows=len(windows),
-                        )
+                    r = dict(
+                        model=str(path),
+                        sample_steps=steps,
+                        guidance=g,
+                        temperature=t,
+                        ade=a.mean().item(),
+                        fde=f.mean().item(),
+                        spread_m=spread.mean().item(),
+                        test_windows=len(windows),
                     )
-                    r = rows[-1]
+                    rows.append(r)
                     print(
                         f"{path}: {steps} steps, guidance {g}, temperature {t}: minADE {r['ade']:.3f}, minFDE {r['fde']:.3f}, spread {r['spread_m']:.3f}",
                         flush=True,
