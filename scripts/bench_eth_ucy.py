@@ -288,6 +288,30 @@ def subsample(windows: Tensor, limit: int | None, *alongside: Tensor | None) -> 
     return windows[keep], *(None if a is None else a[keep] for a in alongside)
 
 
+def split_windows(
+    scene: str, split: str, root: Path, social_gan: bool = False, neighbours: int = 0
+) -> tuple[Tensor, Tensor | None]:
+    """One split's windows of ``scene`` (every ``OBS + PRED`` contiguous frames of one pedestrian,
+    stride 1; ``social_gan``: Social-GAN's version) and, with ``neighbours`` K > 0, the observed
+    prefixes of the K agents nearest each window's walker (``neighbour_prefixes``; None for K = 0)."""
+    from lerobot_sfm.data.eth_ucy import (
+        FRAME_STEP,
+        OBS,
+        PRED,
+        neighbour_prefixes,
+        read_eth_ucy,
+        tracks_to_windows,
+    )
+
+    tracks = read_eth_ucy(scene, split, root)
+    windows = tracks_to_windows(tracks, OBS + PRED, 1, FRAME_STEP, social_gan=social_gan)[0]
+    if not neighbours:
+        return windows, None
+    return windows, neighbour_prefixes(
+        tracks, OBS + PRED, OBS, neighbours, 1, FRAME_STEP, social_gan=social_gan
+    )
+
+
 def mean_step(windows: Tensor) -> float:
     """Mean distance between consecutive frames over every window: the walkers' speed per frame."""
     return float(pace(windows).mean())  # every window has the same length: the mean of their paces
@@ -740,15 +764,7 @@ def protocol(args: argparse.Namespace, cfg: dict, **extra) -> dict:
 
 # --------------------------------------------------------------------------------------------- main
 def main(argv: list[str] | None = None) -> int:
-    from lerobot_sfm.data.eth_ucy import (
-        FRAME_STEP,
-        OBS,
-        PRED,
-        SCENES,
-        neighbour_prefixes,
-        read_eth_ucy,
-        tracks_to_windows,
-    )
+    from lerobot_sfm.data.eth_ucy import OBS, PRED, SCENES
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--root", type=Path, default=REPO.parent / "shared" / "data" / "eth_ucy")
@@ -773,13 +789,9 @@ def main(argv: list[str] | None = None) -> int:
     for scene in args.scenes:
         splits, around = {}, {}
         for split in ("train", "val", "test"):
-            tracks = read_eth_ucy(scene, split, args.root)
-            length, frame_step = OBS + PRED, FRAME_STEP
-            splits[split] = tracks_to_windows(tracks, length, 1, frame_step, social_gan=args.social_gan)[0]
-            if args.neighbours:
-                around[split] = neighbour_prefixes(
-                    tracks, length, OBS, args.neighbours, 1, frame_step, social_gan=args.social_gan
-                )
+            splits[split], around[split] = split_windows(
+                scene, split, args.root, args.social_gan, args.neighbours
+            )
         train = splits["train"]
         test, around["test"] = subsample(splits["test"], limit, around.get("test"))
         val, around["val"] = subsample(splits["val"], limit or args.val_windows, around.get("val"))

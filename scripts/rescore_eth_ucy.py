@@ -23,17 +23,9 @@ import sys
 from pathlib import Path
 
 import torch
-from bench_eth_ucy import REPO, best_of, subsample
+from bench_eth_ucy import REPO, best_of, split_windows, subsample
 
-from lerobot_sfm.data.eth_ucy import (
-    FRAME_STEP,
-    OBS,
-    PRED,
-    SCENES,
-    neighbour_prefixes,
-    read_eth_ucy,
-    tracks_to_windows,
-)
+from lerobot_sfm.data.eth_ucy import OBS, SCENES
 from lerobot_sfm.forecast import Forecaster
 
 
@@ -65,18 +57,12 @@ def main(argv: list[str] | None = None) -> int:
     if args.sample_steps is not None and min(args.sample_steps) < 1:
         p.error(f"--sample-steps must be >= 1, got {args.sample_steps}")
 
-    tracks = read_eth_ucy(args.scene, "test", args.root)
-    test = tracks_to_windows(tracks, OBS + PRED, 1, FRAME_STEP, social_gan=args.social_gan)[0]
     rows, around = [], {}
     for path in args.model:
         forecaster, _ = Forecaster.load(path)
         k = forecaster.neighbours
-        if k not in around:
-            near = (
-                neighbour_prefixes(tracks, OBS + PRED, OBS, k, 1, FRAME_STEP, social_gan=args.social_gan)
-                if k
-                else None
-            )
+        if k not in around:  # the test windows, with the neighbours this model reads
+            test, near = split_windows(args.scene, "test", args.root, args.social_gan, k)
             around[k] = subsample(test, args.windows, near)
         windows, near = around[k]
         own = forecaster.config.sample_steps
