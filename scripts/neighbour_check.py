@@ -22,19 +22,12 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def main(argv: list[str] | None = None) -> int:
-    from lerobot_sfm.data.eth_ucy import (
-        FRAME_STEP,
-        OBS,
-        PRED,
-        neighbour_prefixes,
-        read_eth_ucy,
-        tracks_to_windows,
-    )
+    from lerobot_sfm.data.eth_ucy import OBS
     from lerobot_sfm.forecast import Forecaster
     from lerobot_sfm.metrics import min_ade, min_fde
 
     sys.path.insert(0, str(REPO / "scripts"))
-    from bench_eth_ucy import subsample
+    from bench_eth_ucy import split_windows, subsample
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("model", type=Path, help="a Forecaster saved with neighbours > 0")
@@ -55,9 +48,7 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit(f"{args.model} reads no neighbours (made without --neighbours): nothing to check")
     picked = json.loads((args.model.parent.parent / "rows" / f"{args.model.stem}.json").read_text())["row"]
     sampling = {"guidance": picked["guidance"], "temperature": picked.get("temperature") or 1.0}
-    tracks = read_eth_ucy(args.scene, "test", args.root)
-    windows, _ = tracks_to_windows(tracks, OBS + PRED, 1, FRAME_STEP)
-    around = neighbour_prefixes(tracks, OBS + PRED, OBS, forecaster.neighbours, 1, FRAME_STEP)
+    windows, around = split_windows(args.scene, "test", args.root, neighbours=forecaster.neighbours)
     windows, around = subsample(windows, args.windows, around)
     shuffle = torch.randperm(len(windows), generator=torch.Generator().manual_seed(0))
     ways = {"their neighbours": around, "none present": torch.full_like(around, float("nan"))}
