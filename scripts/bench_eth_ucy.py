@@ -7,8 +7,9 @@
 Protocol (``../shared/docs/BENCHMARKS.md`` B2): per scene, train on ``<root>/<scene>/train`` (the
 leave-one-scene-out split), pick the guidance scale on ``val`` (best-of-K minADE on at most
 ``--val-windows`` windows; never on test), report on every window of ``test``: 20 contiguous frames of
-one pedestrian, 8 observed + 12 predicted, stride 1 (the LED / MoFlow version, test windows ETH 364,
-HOTEL 1197, UNIV 24334, ZARA1 2356, ZARA2 5910; ``--social-gan`` gives Social-GAN's version). The min
+one pedestrian, 8 observed + 12 predicted, stride 1 (the version BENCHMARKS.md gives for LED and MoFlow,
+test windows ETH 364, HOTEL 1197, UNIV 24334, ZARA1 2356, ZARA2 5910; ``--social-gan`` gives
+Social-GAN's version, the one MoFlow's released code scores its student on: docs/benchmarks.md). The min
 over the samples is taken separately for ADE and FDE. Methods, in the same run on the same windows:
 constant velocity (deterministic), sfm (``Forecaster(method="sfm")``) and the dense flow-matching
 ablation (``Forecaster(method="dense")``, the same flow network on coordinates, no primitives); sfm
@@ -811,7 +812,9 @@ def main(argv: list[str] | None = None) -> int:
 
     avg = average(rows, args.scenes, "scene")
     table = scene_table(rows, args.scenes, "scene", avg)
-    windows = "Social-GAN (min_ped=1)" if args.social_gan else "LED / MoFlow (every contiguous window)"
+    windows = (
+        "Social-GAN (min_ped=1)" if args.social_gan else "every contiguous window (BENCHMARKS.md's counts)"
+    )
     result = {
         "benchmark": "B2 ETH/UCY",
         "protocol": protocol(

@@ -1,14 +1,15 @@
 """ETH/UCY pedestrian trajectories (ETH, HOTEL, UNIV, ZARA1, ZARA2), the standard forecasting benchmark.
 
 Layout: ``<root>/<scene>/{train,val,test}/*.txt``, tab-separated ``frame ped_id x y`` in metres at 2.5 Hz
-(frame ids step by 10), the usual leave-one-scene-out split. The protocol (LED, MoFlow) cuts every
-pedestrian's track into windows of 20 consecutive frames (8 observed + 12 predicted), stride 1, keeping
-only windows whose frames are contiguous. Test-window counts under it, over all files of ``<scene>/test``:
+(frame ids step by 10), the usual leave-one-scene-out split. The protocol BENCHMARKS.md gives for LED and
+MoFlow cuts every pedestrian's track into windows of 20 consecutive frames (8 observed + 12 predicted),
+stride 1, keeping only windows whose frames are contiguous. Test-window counts under it, over all files of ``<scene>/test``:
 ETH 364, HOTEL 1197, UNIV 24334, ZARA1 2356, ZARA2 5910.
 
 Social-GAN's loader additionally drops a window when fewer than two pedestrians are present at all 20 of
 its frames (``min_ped=1``); ``social_gan=True`` applies that filter and gives ETH 181, HOTEL 1053,
-UNIV 24334, ZARA1 2253, ZARA2 5833.
+UNIV 24334, ZARA1 2253, ZARA2 5833. (MoFlow's released code scores its student on this version:
+``docs/benchmarks.md``, "the published rows' protocol".)
 
 The generic reader :func:`read_track_file` (``frame agent x y [z ...]``) is shared with the 3DMoTraj layout.
 """
