@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 import warnings
+from collections.abc import Callable
 from dataclasses import asdict, fields
 from pathlib import Path
 
@@ -318,6 +319,7 @@ class Forecaster:
         speed_range: tuple[float, float] | None = None,
         retries: int = 0,
         neighbours: Tensor | None = None,
+        on_step: Callable[[int], None] | None = None,
     ) -> list[dict[str, float]]:
         """Fit the dictionary and the flow jointly on physical windows ``(N, C, T_obs + T_pred)``.
 
@@ -337,6 +339,9 @@ class Forecaster:
         forecaster would make at that rate, and the history returned is the last run's (its ``lr``
         says the rate). ``neighbours`` ``(N, K, C, T_obs)``: the agents around each window, for a
         forecaster made with ``neighbours > 0`` (the augmentations turn and scale them with it).
+        ``on_step(step)`` runs after every training step (:func:`lerobot_sfm.train.fit`), with this
+        forecaster holding that step's weights, so it can :meth:`save` snapshots of the run (a
+        retry runs it again from step 0).
         """
         if retries < 0:
             raise ValueError(f"retries must be >= 0, got {retries}")
@@ -401,7 +406,14 @@ class Forecaster:
             return self.model.loss(y_aug, valid[idx], self.context(y_aug[..., : self.obs_len], around_aug))
 
         history = fit(
-            self.model, loss_fn, steps, lr=lr, progress=progress, desc=self.method, warn_diverged=not retries
+            self.model,
+            loss_fn,
+            steps,
+            lr=lr,
+            progress=progress,
+            desc=self.method,
+            warn_diverged=not retries,
+            on_step=on_step,
         )
         message = diverged(history) if retries else None
         if message is None:
@@ -413,7 +425,17 @@ class Forecaster:
         )
         self.model.load_state_dict(start)
         return self.fit(
-            windows, steps, batch_size, lr / 2, seed, progress, rotate, speed_range, retries - 1, neighbours
+            windows,
+            steps,
+            batch_size,
+            lr / 2,
+            seed,
+            progress,
+            rotate,
+            speed_range,
+            retries - 1,
+            neighbours,
+            on_step,
         )
 
     @torch.no_grad()

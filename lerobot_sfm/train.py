@@ -69,6 +69,7 @@ def fit(
     desc: str = "train",
     warn_diverged: bool = True,
     ema_decay: float = 0.0,
+    on_step: Callable[[int], None] | None = None,
 ) -> list[dict[str, float]]:
     """Minimise ``loss_fn(step)`` (a per-sample loss and its parts) for ``steps`` steps.
 
@@ -77,6 +78,8 @@ def fit(
     is off (a caller that trains again instead). With ``ema_decay > 0`` a moving average of the
     weights is folded in after every step (:func:`ema_decay_at`, as the policy's) and ``module``
     ends holding it instead of the last step's weights; 0 (the default) trains exactly as before.
+    ``on_step(step)`` runs after every optimizer step (0-based), with ``module`` holding that step's
+    weights: a place to save snapshots of a long run.
     """
     if steps < 1:
         raise ValueError(f"steps must be >= 1, got {steps}")
@@ -108,6 +111,8 @@ def fit(
         row = {"loss": float(loss.detach())} | {k: float(v.detach().mean()) for k, v in parts.items()}
         row["lr"] = rate
         history.append(row)
+        if on_step is not None:
+            on_step(step)
         if step % 20 == 0:
             bar.set_postfix(loss=f"{row['loss']:.4f}", rec=f"{row.get('psi_rec', float('nan')):.4f}")
     if average is not None:

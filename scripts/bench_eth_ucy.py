@@ -69,6 +69,13 @@ def add_common_args(p: argparse.ArgumentParser, default_steps: int = 3000) -> No
         help="where a model's training diverges (lerobot_sfm.train.diverged), train it again from the same "
         "start at half the learning rate, up to this many times (Forecaster.fit(retries=...))",
     )
+    p.add_argument(
+        "--snapshot-every",
+        type=int,
+        default=0,
+        help="also save the fitting model every this many steps, beside the row's model "
+        "(<out>/models/<scene>__<method>.step<N>.pt; rescore_eth_ucy.py scores them; 0: off)",
+    )
     p.add_argument("--samples", type=int, default=20, help="K of best-of-K")
     p.add_argument(
         "--tune-steps",
@@ -624,6 +631,13 @@ def fitted_forecaster(
         channels, length = train.shape[1], train.shape[2]
         torch.manual_seed(args.seed)  # initial weights too: a row must not depend on the rows before it
         forecaster = build(method, channels, obs, length - obs, cfg, frame, **overrides)
+        every = args.snapshot_every if saved_model is not None else 0
+
+        def snapshot(step: int) -> None:  # the last step's weights are the row's model itself
+            if every and (step + 1) % every == 0 and step + 1 < cfg["steps"]:
+                path = saved_model[0].with_suffix(f".step{step + 1}.pt")
+                forecaster.save(path, training=saved_model[1], snapshot_step=step + 1)
+
         start = time.perf_counter()
         history = forecaster.fit(
             train,
@@ -636,6 +650,7 @@ def fitted_forecaster(
             speed_range=cfg.get("speed_range"),
             retries=cfg.get("retries", 0),
             neighbours=around.get("train"),
+            on_step=snapshot,
         )
         last, best, _ = loss_rise(history)
         fitted = {

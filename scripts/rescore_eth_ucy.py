@@ -45,6 +45,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--eval-batch", type=int, default=16, help="windows per sampling chunk (as the row's run)")
     p.add_argument("--seed", type=int, default=0, help="the row's --seed (its test draws use seed + 7)")
     p.add_argument("--social-gan", action="store_true", help="Social-GAN's windows (as the row's run)")
+    p.add_argument(
+        "--split",
+        choices=("test", "val"),
+        default="test",
+        help="the windows scored: test, or val (with --windows 256, the ones the row's run picked its setting on)",
+    )
     p.add_argument("--windows", type=int, default=None, help="at most this many test windows (evenly spread)")
     p.add_argument("--out", type=Path, default=None, help="also write the rows as JSON here")
     p.add_argument("--threads", type=int, default=1)
@@ -62,8 +68,8 @@ def main(argv: list[str] | None = None) -> int:
         forecaster, _ = Forecaster.load(path)
         k = forecaster.neighbours
         if k not in around:  # the test windows, with the neighbours this model reads
-            test, near = split_windows(args.scene, "test", args.root, args.social_gan, k)
-            around[k] = subsample(test, args.windows, near)
+            windows, near = split_windows(args.scene, args.split, args.root, args.social_gan, k)
+            around[k] = subsample(windows, args.windows, near)
         windows, near = around[k]
         own = forecaster.config.sample_steps
         for steps in args.sample_steps or [own]:
@@ -91,7 +97,8 @@ def main(argv: list[str] | None = None) -> int:
                         ade=a.mean().item(),
                         fde=f.mean().item(),
                         spread_m=spread.mean().item(),
-                        test_windows=len(windows),
+                        split=args.split,
+                        windows=len(windows),
                     )
                     rows.append(r)
                     print(
@@ -100,7 +107,7 @@ def main(argv: list[str] | None = None) -> int:
                     )
 
     lines = [
-        f"{args.scene}, best-of-{args.samples} (m), {rows[0]['test_windows']} test windows",
+        f"{args.scene}, best-of-{args.samples} (m), {rows[0]['windows']} {args.split} windows",
         "",
         "| model | Euler steps | guidance | temperature | minADE/minFDE | spread at the horizon |",
         "|---|---|---|---|---|---|",

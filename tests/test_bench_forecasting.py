@@ -432,45 +432,46 @@ def test_bench_rescores_saved_models_when_only_the_sampling_changes(shared_data,
 
 def test_rescore_gives_a_saved_models_row_again_and_scores_other_euler_steps(shared_data, tmp_path):
     """scripts/rescore_eth_ucy.py at a row's guidance, temperature and steps gives the row's numbers
-    (the same windows and draws), and scores the same model with other Euler steps."""
+    (the same windows and draws) on test and, with --split val, the validation score the row picked
+    its setting by; it scores the same model with other Euler steps, and the snapshots that
+    --snapshot-every saved during the fit."""
     root = ["--root", str(shared_data / "eth_ucy")]
     result, _ = run_script(
-        "bench_eth_ucy.py", tmp_path / "b2", *root, "--scenes", "hotel", "--methods", "sfm", "dense"
+        "bench_eth_ucy.py",
+        tmp_path / "b2",
+        *root,
+        *("--scenes", "hotel", "--methods", "sfm", "dense", "--snapshot-every", "1"),
     )
-    for row in result["results"]:
-        model = tmp_path / "b2" / "models" / f"hotel__{row['method']}.pt"
+
+    def rescore(model: Path, row: dict, *extra: str) -> tuple[list[dict], str]:
         cmd = [sys.executable, str(REPO / "scripts" / "rescore_eth_ucy.py"), *root, "--scene", "hotel"]
-        cmd += [
-            "--model",
-            str(model),
-            "--windows",
-            "4",
-            "--eval-batch",
-            "256",
-            "--no-progress",
-            "--out",
-            str(tmp_path / "r.json"),
-        ]
-        cmd += [
-            "--guidance",
-            str(row["guidance"]),
-            "--temperature",
-            str(row["temperature"]),
-            "--sample-steps",
-            "2",
-            "1",
-        ]
+        cmd += ["--model", str(model), "--windows", "4", "--eval-batch", "256", "--no-progress"]
+        cmd += ["--out", str(tmp_path / "r.json"), "--guidance", str(row["guidance"])]
+        cmd += ["--temperature", str(row["temperature"]), *extra]
         proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120, cwd=REPO)
         assert proc.returncode == 0, proc.stderr[-3000:]
-        same, fewer = json.loads((tmp_path / "r.json").read_text())["rows"]  # --smoke trains 2-step samplers
+        return json.loads((tmp_path / "r.json").read_text())["rows"], proc.stdout
+
+    for row in result["results"]:
+        model = tmp_path / "b2" / "models" / f"hotel__{row['method']}.pt"
+        (same, fewer), printed = rescore(model, row, "--sample-steps", "2", "1")  # --smoke: 2-step samplers
         again = (same["ade"], same["fde"], same["spread_m"])
         assert again == pytest.approx((row["ade"], row["fde"], row["spread_m"]), abs=1e-6), row["method"]
-        assert fewer["sample_steps"] == 1 and fewer["test_windows"] == 4
+        assert fewer["sample_steps"] == 1 and fewer["windows"] == 4 and fewer["split"] == "test"
         if (
             row["method"] == "dense"
         ):  # sfm's thresholded events may not move with one step fewer; dense's points do
             assert fewer["ade"] != same["ade"]
-        assert f"| `{model}` | 1 | {row['guidance']} |" in proc.stdout
+        assert f"| `{model}` | 1 | {row['guidance']} |" in printed
+        (val,), _ = rescore(model, row, "--split", "val")
+        assert val["split"] == "val" and val["ade"] == pytest.approx(row["val_min_ade"][str(row["guidance"])])
+        # --smoke fits 3 steps: snapshots after steps 1 and 2, the third is the row's model itself
+        snapshots = sorted(p.name for p in model.parent.glob(f"hotel__{row['method']}.step*.pt"))
+        assert snapshots == [f"hotel__{row['method']}.step{n}.pt" for n in (1, 2)]
+        _, extra = Forecaster.load(model.with_suffix(".step1.pt"))
+        assert extra["snapshot_step"] == 1
+        (early,), _ = rescore(model.with_suffix(".step1.pt"), row)
+        assert early["ade"] != same["ade"]  # one step of training in, not the fitted model
     missing = subprocess.run(
         [
             sys.executable,
