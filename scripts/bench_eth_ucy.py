@@ -74,7 +74,7 @@ def add_common_args(p: argparse.ArgumentParser, default_steps: int = 3000) -> No
         type=int,
         default=0,
         help="also save the fitting model every this many steps, beside the row's model "
-        "(<out>/models/<scene>__<method>.step<N>.pt; rescore_eth_ucy.py scores them; 0: off)",
+        "(<out>/models/<row>.step<N>.pt, e.g. eth__sfm.step300.pt; rescore_eth_ucy.py scores them; 0: off)",
     )
     p.add_argument("--samples", type=int, default=20, help="K of best-of-K")
     p.add_argument(

@@ -24,7 +24,13 @@ def summary(paths: list[Path]) -> str:
         info = path / "eval_info.json" if path.is_dir() else path
         if not info.is_file():
             raise SystemExit(f"{info} does not exist: pass a lerobot-eval --output_dir or its eval_info.json")
-        row = eval_row(info)
+        try:
+            row = eval_row(info)
+        except (ValueError, KeyError, TypeError) as err:  # a log, or another JSON, passed by a glob
+            raise SystemExit(
+                f"{info} is not a lerobot-eval eval_info.json ({type(err).__name__}: {err}): pass a "
+                "lerobot-eval --output_dir or its eval_info.json"
+            ) from None
         lines.append(f"| {path} | {reward_cells(row)} | {row['pc_success']:.1f} % | {row['n_episodes']} |")
     return "\n".join(lines)
 

@@ -146,6 +146,10 @@ def test_table_gives_each_mean_with_its_standard_error_and_the_best_episode(tmp_
     assert listed[3].startswith(f"| {info} | 0.500 ± 0.208 |")
     with pytest.raises(SystemExit, match="lerobot-eval --output_dir"):
         script("summarize_evals").summary([tmp_path / "missing"])
+    log = tmp_path / "eval.log"  # what a glob over a runs folder also picks up
+    log.write_text("INFO lerobot-eval started\n")
+    with pytest.raises(SystemExit, match="eval.log is not a lerobot-eval eval_info.json"):
+        script("summarize_evals").summary([log])
 
 
 def write_video(path: Path, colours: list[int], size: int = 32) -> None:
