@@ -1,15 +1,18 @@
 #!/usr/bin/env python
-"""Score forecasters saved by ``bench_eth_ucy.py`` (``<out>/models/*.pt``, fitted or ``.tuned.pt``)
-on one scene's test windows at the sampling settings given, with no validation pick and no
-training: every combination of ``--sample-steps`` (default: the model's own), ``--guidance`` and
+"""Score forecasters saved by ``bench_eth_ucy.py`` (``<out>/models/*.pt``, fitted, ``.tuned.pt`` or the
+``.step<N>.pt`` snapshots of ``--snapshot-every``) on one scene's test windows (``--split val``: its
+validation windows) at the sampling settings given, with no validation pick and no training:
+every combination of ``--sample-steps`` (default: the model's own), ``--guidance`` and
 ``--temperature`` is one row of best-of-``--samples`` minADE/minFDE and of how far the samples
 fan out at the horizon (``endpoint_spread``: mean distance of their final positions from their
 centroid, metres).
 
 The draws are seeded as ``bench_eth_ucy.py`` seeds its test evaluation (``--seed`` + 7, chunks of
 ``--eval-batch``), so a model scored at its row's guidance, temperature and steps gives that row's
-numbers again. What it is for: to ask whether a row moved because of its model or because of how
-it was sampled (fewer Euler steps, another temperature than validation picked).
+numbers again (and, with ``--split val --windows 256``, the validation scores it picked its setting
+by). What it is for: to ask whether a row moved because of its model or because of how it was
+sampled (fewer Euler steps, another temperature than validation picked), and how a fit's
+snapshots score along the way.
 
     .venv/bin/python scripts/rescore_eth_ucy.py --scene hotel \\
         --model runs/b2/models/hotel__sfm.pt --sample-steps 10 2 --temperature 1.0 1.5
