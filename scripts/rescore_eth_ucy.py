@@ -54,7 +54,9 @@ def main(argv: list[str] | None = None) -> int:
         default="test",
         help="the windows scored: test, or val (with --windows 256, the ones the row's run picked its setting on)",
     )
-    p.add_argument("--windows", type=int, default=None, help="at most this many test windows (evenly spread)")
+    p.add_argument(
+        "--windows", type=int, default=None, help="at most this many windows of --split (evenly spread)"
+    )
     p.add_argument("--out", type=Path, default=None, help="also write the rows as JSON here")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--no-progress", action="store_true", help="no tqdm bars")
@@ -70,7 +72,7 @@ def main(argv: list[str] | None = None) -> int:
     for path in args.model:
         forecaster, _ = Forecaster.load(path)
         k = forecaster.neighbours
-        if k not in around:  # the test windows, with the neighbours this model reads
+        if k not in around:  # the --split windows, with the neighbours this model reads
             windows, near = split_windows(args.scene, args.split, args.root, args.social_gan, k)
             around[k] = subsample(windows, args.windows, near)
         windows, near = around[k]
