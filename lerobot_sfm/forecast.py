@@ -41,25 +41,18 @@ def constant_velocity(observed: Tensor, pred_len: int) -> Tensor:
     return observed[..., -1:] + velocity * steps
 
 
-def representative_samples(paths: Tensor, k: int, iters: int = 10) -> Tensor:
-    """``k`` of each row's samples that stand for all of them: ``(B, S, C, T)`` to ``(B, k, C, T)``.
+def kmeans(x: Tensor, k: int, iters: int = 10) -> tuple[Tensor, Tensor]:
+    """k-means of each row's ``S`` points ``(B, S, D)`` (squared distance): the centres ``(B, k, D)`` and
+    the seed points' indices ``(B, k)``.
 
-    k-means over each row's ``S`` samples (flattened, squared distance; seeded by farthest-point
-    sampling from the sample nearest the row's mean, so it is deterministic), then each cluster's
-    member nearest its centre. Every kept path is one of the samples (for sfm still a composition
-    of atoms); no ground truth is read, so best-of-``k`` over them is an honest forecast set that
-    spreads its ``k`` guesses over the distribution instead of spending several on one mode.
+    Seeded by farthest-point sampling from the point nearest the row's mean, so it is deterministic
+    and every seed is one of the points; a cluster that loses every member keeps its centre.
     """
-    b, s = paths.shape[:2]
-    if not 1 <= k <= s:
-        raise ValueError(f"k must be in 1..{s} (the samples drawn per row), got {k}")
-    if k == s:
-        return paths
-    x = paths.flatten(2)
+    b = x.shape[0]
     rows = torch.arange(b, device=x.device)
 
-    def sq_dist(centres: Tensor) -> Tensor:  # (B, S, k')
-        return (x[:, :, None] - centres[:, None]).pow(2).sum(-1)
+    def sq_dist(centres: Tensor) -> Tensor:  # (B, S, k'), without the (B, S, k', D) differences in memory
+        return torch.cdist(x, centres, compute_mode="donot_use_mm_for_euclid_dist").pow(2)
 
     first = sq_dist(x.mean(1, keepdim=True))[..., 0].argmin(1)
     seeds, nearest = [first], sq_dist(x[rows, first][:, None])[..., 0]
@@ -73,8 +66,27 @@ def representative_samples(paths: Tensor, k: int, iters: int = 10) -> Tensor:
         member = torch.nn.functional.one_hot(sq_dist(centres).argmin(-1), k).to(x.dtype)  # (B, S, k)
         count = member.sum(1)
         mean = member.transpose(1, 2) @ x / count.clamp(min=1)[..., None]
-        centres = torch.where(count[..., None] > 0, mean, centres)  # an empty cluster keeps its centre
-    dist = sq_dist(centres)
+        centres = torch.where(count[..., None] > 0, mean, centres)
+    return centres, seeds
+
+
+def representative_samples(paths: Tensor, k: int, iters: int = 10) -> Tensor:
+    """``k`` of each row's samples that stand for all of them: ``(B, S, C, T)`` to ``(B, k, C, T)``.
+
+    :func:`kmeans` over each row's ``S`` samples (flattened), then each cluster's member nearest its
+    centre. Every kept path is one of the samples (for sfm still a composition of atoms); no ground
+    truth is read, so best-of-``k`` over them is an honest forecast set that spreads its ``k``
+    guesses over the distribution instead of spending several on one mode.
+    """
+    b, s = paths.shape[:2]
+    if not 1 <= k <= s:
+        raise ValueError(f"k must be in 1..{s} (the samples drawn per row), got {k}")
+    if k == s:
+        return paths
+    x = paths.flatten(2)
+    rows = torch.arange(b, device=x.device)
+    centres, seeds = kmeans(x, k, iters)
+    dist = (x[:, :, None] - centres[:, None]).pow(2).sum(-1)
     member = torch.nn.functional.one_hot(dist.argmin(-1), k).bool()
     pick = torch.where(member, dist, torch.inf).argmin(1)  # (B, k): each cluster's member nearest its centre
     empty = ~member.any(1)
@@ -97,6 +109,91 @@ def first_distinct(paths: Tensor, k: int) -> Tensor:
 
 
 KEEP = {"representatives": representative_samples, "distinct": first_distinct}
+
+
+class NearestFutures:
+    """Best-of-K with no model: the futures of the training windows whose observed prefixes are
+    nearest, summarised by k-means into K paths.
+
+    Every window is put in its walker's frame: relative to its last observed point, turned so that
+    the prefix's overall motion points along the first axis (:func:`~lerobot_sfm.frames.heading_angle`,
+    the plane of the first two coordinates) and divided by its pace (the prefix's mean step,
+    :func:`~lerobot_sfm.frames.pace`), or by ``pace_floor`` (physical units) where the pace is below
+    it, so that a walker standing still does not have its jitter blown up to a walk. A prefix's
+    ``neighbours`` nearest training prefixes in that frame (Euclidean) give their futures, and
+    :func:`kmeans` of those futures gives the K forecasts, turned and scaled back into the prefix's
+    own frame. Nothing is learned and no future of the forecast window is read; the forecasts are
+    deterministic. What it measures: how far the demonstrated futures of similar prefixes, kept as
+    they are, already go under best-of-K (B2, ``docs/benchmarks.md``).
+    """
+
+    def __init__(
+        self,
+        obs_len: int,
+        pred_len: int,
+        neighbours: int = 400,
+        pace_floor: float = 0.4,
+        iters: int = 20,
+        chunk: int = 256,
+    ) -> None:
+        if obs_len < 2 or pred_len < 1:
+            raise ValueError(f"need obs_len >= 2 and pred_len >= 1, got {obs_len} and {pred_len}")
+        if neighbours < 1 or pace_floor <= 0 or iters < 0 or chunk < 1:
+            raise ValueError(
+                "need neighbours >= 1, pace_floor > 0, iters >= 0 and chunk >= 1, got "
+                f"{neighbours}, {pace_floor}, {iters} and {chunk}"
+            )
+        self.obs_len, self.pred_len = obs_len, pred_len
+        self.neighbours, self.pace_floor, self.iters, self.chunk = neighbours, pace_floor, iters, chunk
+        self.prefixes: Tensor | None = None  # (N, C * obs_len), walker frame
+        self.futures: Tensor | None = None  # (N, C * pred_len), walker frame
+
+    def walker_frame(self, observed: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """The anchor ``(B, C, 1)``, turn ``(B,)`` and scale ``(B,)`` that take windows with these
+        prefixes ``(B, C, T_obs)`` to their walkers' frames: ``rotate_plane(x - anchor, -turn) / scale``."""
+        return observed[..., -1:], heading_angle(observed), pace(observed).clamp(min=self.pace_floor)
+
+    def _check(self, x: Tensor, steps: int, what: str) -> None:
+        if x.dim() != 3 or x.shape[1] < 2 or x.shape[2] != steps:
+            raise ValueError(f"{what} must be (N, C >= 2, {steps}), got {tuple(x.shape)}")
+        check_finite(what, x)
+
+    def fit(self, windows: Tensor) -> NearestFutures:
+        """Keep the training windows ``(N, C, T_obs + T_pred)`` in their walkers' frames."""
+        self._check(windows, self.obs_len + self.pred_len, "training windows")
+        anchor, turn, scale = self.walker_frame(windows[..., : self.obs_len])
+        y = rotate_plane(windows - anchor, -turn) / scale[:, None, None]
+        self.prefixes = y[..., : self.obs_len].flatten(1)
+        self.futures = y[..., self.obs_len :].flatten(1)
+        return self
+
+    @torch.no_grad()
+    def predict(self, observed: Tensor, num_samples: int = 20) -> Tensor:
+        """``num_samples`` forecasts ``(B, num_samples, C, T_pred)`` of prefixes ``(B, C, T_obs)``."""
+        if self.prefixes is None or self.futures is None:
+            raise ValueError("NearestFutures is not fitted: call fit(training windows) first")
+        self._check(observed, self.obs_len, "observed")
+        channels = observed.shape[1]
+        if channels * self.obs_len != self.prefixes.shape[1]:
+            raise ValueError(f"observed has {channels} coordinates, the training windows had another number")
+        neighbours = min(self.neighbours, len(self.prefixes))
+        if not 1 <= num_samples <= neighbours:
+            raise ValueError(
+                f"num_samples must be in 1..{neighbours} (the neighbours whose futures are clustered), "
+                f"got {num_samples}"
+            )
+        anchor, turn, scale = self.walker_frame(observed)
+        keys = (rotate_plane(observed - anchor, -turn) / scale[:, None, None]).flatten(1)
+        out = []
+        for i in range(0, len(keys), self.chunk):  # a chunk's distances to every training prefix at once
+            near = (
+                torch.cdist(keys[i : i + self.chunk], self.prefixes).topk(neighbours, largest=False).indices
+            )
+            out.append(kmeans(self.futures[near], num_samples, self.iters)[0])
+        centres = torch.cat(out).view(len(keys) * num_samples, channels, self.pred_len)
+        turn, scale = turn.repeat_interleave(num_samples), scale.repeat_interleave(num_samples)
+        paths = rotate_plane(centres * scale[:, None, None], turn)
+        return paths.view(len(keys), num_samples, channels, self.pred_len) + anchor[:, None]
 
 
 class Forecaster:

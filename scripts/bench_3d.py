@@ -96,7 +96,8 @@ def load_scenario(root: Path, scenario: str, smoke: bool, val_windows: int) -> t
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_data_args(p)
-    p.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
+    # B3's table compares sfm with constant velocity and dense (BENCHMARKS.md); the others are asked for by name
+    p.add_argument("--methods", nargs="+", default=["constant velocity", "sfm", "dense"], choices=METHODS)
     add_common_args(p)
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)

@@ -40,7 +40,7 @@ from bench_args import package_versions
 from torch import Tensor
 from tqdm.auto import tqdm
 
-from lerobot_sfm.forecast import KEEP, PACE_FLOOR, Forecaster, constant_velocity
+from lerobot_sfm.forecast import KEEP, PACE_FLOOR, Forecaster, NearestFutures, constant_velocity
 from lerobot_sfm.frames import pace
 from lerobot_sfm.metrics import distinct_samples, endpoint_spread, fde_ade_ratio, min_ade, min_fde
 from lerobot_sfm.placement import SEQUENCE_GRADIENTS
@@ -48,7 +48,7 @@ from lerobot_sfm.train import loss_rise
 
 REPO = Path(__file__).resolve().parents[1]
 
-METHODS = ("constant velocity", "sfm", "dense")
+METHODS = ("constant velocity", "nearest futures", "sfm", "dense")
 SMOKE_WINDOWS = 4  # test and validation windows per scene under --smoke
 
 
@@ -203,6 +203,21 @@ def add_common_args(p: argparse.ArgumentParser, default_steps: int = 3000) -> No
         choices=sorted(KEEP),
         help="which --samples of the --pool to score: k-means medoids, or the first distinct draws "
         "(sampling without replacement: lerobot_sfm.forecast.first_distinct)",
+    )
+    p.add_argument(
+        "--nearest-neighbours",
+        type=int,
+        nargs="+",
+        default=[100, 200, 400, 800],
+        help="'nearest futures': how many nearest training prefixes' futures to cluster, one picked on val",
+    )
+    p.add_argument(
+        "--nearest-pace-floor",
+        type=float,
+        nargs="+",
+        default=[0.2, 0.4, 0.6],
+        help="'nearest futures': the slowest pace (data units a step) a window is divided by, one picked on "
+        "val together with --nearest-neighbours (lerobot_sfm.forecast.NearestFutures)",
     )
     p.add_argument("--val-windows", type=int, default=256, help="validation windows for picking guidance")
     p.add_argument("--eval-batch", type=int, default=256, help="windows per sampling chunk")
@@ -359,8 +374,8 @@ def best_of(
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Per-window minADE, minFDE, distinct forecasts (:func:`distinct_samples`) and the forecasts'
     spread at the horizon (:func:`endpoint_spread`, metres) ``(W,)`` of ``samples``;
-    ``None`` is constant velocity. ``neighbours``: the agents around each window, for a forecaster
-    that reads them.
+    ``None`` is constant velocity; a :class:`NearestFutures` forecasts with nothing to sample.
+    ``neighbours``: the agents around each window, for a forecaster that reads them.
 
     Sampling runs ``chunk`` windows at a time so that UNIV's 24334 windows x 20 samples fit; the
     seed is set once, so the numbers depend on (seed, chunk), not on anything run before.
@@ -373,15 +388,18 @@ def best_of(
     torch.manual_seed(seed)
     ades, fdes, distinct, spread = [], [], [], []
     for i in tqdm(range(0, len(windows), chunk), desc=desc, disable=not progress, dynamic_ncols=True):
-        s = forecaster.predict(
-            observed[i : i + chunk],
-            samples,
-            guidance=guidance,
-            temperature=temperature,
-            pool=pool,
-            keep=keep,
-            neighbours=None if neighbours is None else neighbours[i : i + chunk],
-        )
+        if isinstance(forecaster, NearestFutures):
+            s = forecaster.predict(observed[i : i + chunk], samples)
+        else:
+            s = forecaster.predict(
+                observed[i : i + chunk],
+                samples,
+                guidance=guidance,
+                temperature=temperature,
+                pool=pool,
+                keep=keep,
+                neighbours=None if neighbours is None else neighbours[i : i + chunk],
+            )
         ades.append(min_ade(s, future[i : i + chunk]))
         fdes.append(min_fde(s, future[i : i + chunk]))
         distinct.append(distinct_samples(s))
@@ -476,10 +494,21 @@ def row_settings(
         made_by["pool"] = args.pool
     if args.keep != "representatives":  # as above
         made_by["keep"] = args.keep
+    if method == "nearest futures":
+        made_by["nearest"] = {"neighbours": args.nearest_neighbours, "pace_floor": args.nearest_pace_floor}
     return method_settings(json.loads(json.dumps(made_by)))
 
 
-SAMPLING_SETTINGS = ("samples", "guidance", "val_windows", "eval_batch", "temperature", "pool", "keep")
+SAMPLING_SETTINGS = (
+    "samples",
+    "guidance",
+    "val_windows",
+    "eval_batch",
+    "temperature",
+    "pool",
+    "keep",
+    "nearest",
+)
 
 
 def training_settings(made_by: dict) -> dict:
@@ -527,6 +556,9 @@ def evaluate_method(
         start = time.perf_counter()
         a, f, n, spread = best_of(None, test, obs, 1, args.eval_batch, args.seed)
         row.update(train_s=0.0, eval_s=time.perf_counter() - start, guidance=None, samples=1)
+    elif method == "nearest futures":
+        row.update(nearest_futures(train, val, test, obs, args, progress, label))
+        a, f, n, spread = row.pop("scores")
     else:
         forecaster, fitted = fitted_forecaster(
             method, train, obs, args, cfg, frame, saved_model, around, overrides
@@ -596,6 +628,42 @@ def evaluate_method(
         row.update(composition_ade=float(a.mean()), composition_fde=float(f.mean()))
     row["fde_ade"] = fde_ade_ratio(row["fde"], row["ade"])
     return row
+
+
+def nearest_futures(
+    train: Tensor, val: Tensor, test: Tensor, obs: int, args: argparse.Namespace, progress: bool, label: str
+) -> dict:
+    """The ``nearest futures`` row's settings, picked on ``val`` from ``--nearest-neighbours`` x
+    ``--nearest-pace-floor`` by best-of-K minADE, and its per-window scores on ``test`` (``scores``)."""
+    grid = [
+        (n, f) for f in dict.fromkeys(args.nearest_pace_floor) for n in dict.fromkeys(args.nearest_neighbours)
+    ]
+
+    def made(n: int, f: float) -> NearestFutures:
+        return NearestFutures(obs, train.shape[-1] - obs, n, f, chunk=args.eval_batch).fit(train)
+
+    def name(n: int, f: float) -> str:
+        return f"neighbours {n}, pace floor {f}"
+
+    score = {}
+    if len(grid) > 1 and len(val):
+        for n, f in grid:
+            score[name(n, f)] = float(
+                best_of(made(n, f), val, obs, args.samples, args.eval_batch, 0)[0].mean()
+            )
+    n, f = min(grid, key=lambda nf: score.get(name(*nf), 0.0))
+    start = time.perf_counter()
+    scores = best_of(made(n, f), test, obs, args.samples, args.eval_batch, 0, progress=progress, desc=label)
+    return {
+        "train_s": 0.0,
+        "eval_s": time.perf_counter() - start,
+        "neighbours": n,
+        "pace_floor": f,
+        "val_min_ade": score,
+        "guidance": None,
+        "samples": args.samples,
+        "scores": scores,
+    }
 
 
 def fitted_forecaster(

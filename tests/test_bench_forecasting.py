@@ -18,7 +18,14 @@ import torch
 from test_bench_generation import assert_records_its_environment, script
 
 from lerobot_sfm.dense import DenseFlowConfig, DenseFlowModel
-from lerobot_sfm.forecast import PACE_FLOOR, Forecaster, first_distinct, representative_samples
+from lerobot_sfm.forecast import (
+    PACE_FLOOR,
+    Forecaster,
+    NearestFutures,
+    first_distinct,
+    representative_samples,
+)
+from lerobot_sfm.frames import rotate_plane
 from lerobot_sfm.train import loss_rise
 
 REPO = Path(__file__).resolve().parents[1]
@@ -242,22 +249,28 @@ def run_script(name: str, out: Path, *extra: str, stdout: list | None = None) ->
 
 
 METHODS = {"constant velocity", "sfm", "dense"}
+B2_METHODS = METHODS | {"nearest futures"}
 
 
 def test_bench_eth_ucy_smoke(shared_data, tmp_path):
     result, md = run_script("bench_eth_ucy.py", tmp_path / "b2", "--root", str(shared_data / "eth_ucy"))
     scenes = ["eth", "hotel", "univ", "zara1", "zara2"]
-    assert {(r["scene"], r["method"]) for r in result["results"]} == {(s, m) for s in scenes for m in METHODS}
+    assert {(r["scene"], r["method"]) for r in result["results"]} == {
+        (s, m) for s in scenes for m in B2_METHODS
+    }
     assert all(r["test_windows"] == 4 for r in result["results"])
     for r in result["results"]:  # distinct forecasts per window: 1 for constant velocity, at most K
         assert r["distinct"] == 1.0 if r["method"] == "constant velocity" else 1.0 <= r["distinct"] <= 20.0
         assert r["spread_m"] == 0.0 if r["method"] == "constant velocity" else r["spread_m"] > 0.0
         assert r["mean_step_m"]["train"] > 0 and r["mean_step_m"]["test"] > 0
+        if r["method"] == "nearest futures":  # its two settings picked on val from the 4 x 3 grid
+            assert r["neighbours"] in (100, 200, 400, 800) and r["pace_floor"] in (0.2, 0.4, 0.6)
+            assert len(r["val_min_ade"]) == 12 and r["train_s"] == 0.0
         if r["method"] == "sfm":  # the composition of each window's own placement, its future steps
             assert r["composition_ade"] > 0 and r["composition_fde"] > 0
-    assert set(result["average"]) == METHODS
+    assert set(result["average"]) == B2_METHODS
     assert md.startswith("| method | eth ADE/FDE | hotel ADE/FDE |") and "average ADE/FDE | FDE/ADE |" in md
-    assert all(f"| {m} |" in md for m in METHODS)
+    assert all(f"| {m} |" in md for m in B2_METHODS)
 
 
 def test_bench_rows_are_reused_across_processes_and_only_with_the_same_settings(shared_data, tmp_path):
@@ -267,12 +280,12 @@ def test_bench_rows_are_reused_across_processes_and_only_with_the_same_settings(
     for scene in ("eth", "hotel"):
         result, _ = run_script("bench_eth_ucy.py", out, *root, "--scenes", scene, "--reuse")
         alone.update({(r["scene"], r["method"]): r for r in result["results"]})
-    assert len(list((out / "rows").glob("*.json"))) == 6
+    assert len(list((out / "rows").glob("*.json"))) == 8
     printed = []
     result, md = run_script(
         "bench_eth_ucy.py", out, *root, "--scenes", "eth", "hotel", "--reuse", stdout=printed
     )
-    assert printed[0].count(": reused ") == 6 and "| method | eth ADE/FDE | hotel ADE/FDE |" in md
+    assert printed[0].count(": reused ") == 8 and "| method | eth ADE/FDE | hotel ADE/FDE |" in md
     assert {(r["scene"], r["method"]): r for r in result["results"]} == alone
     # a row made with other settings is never mixed in: the error names what differs
     cmd = [sys.executable, str(REPO / "scripts" / "bench_eth_ucy.py"), "--smoke", "--no-progress"]
@@ -286,6 +299,14 @@ def test_bench_rows_are_reused_across_processes_and_only_with_the_same_settings(
         "bench_eth_ucy.py", out, *root, "--scenes", "eth", "--reuse", "--residual", *baselines, stdout=printed
     )
     assert printed[0].count(": reused ") == 2
+    # nearest futures' grid is a sampling setting: another grid computes the row again, no error
+    printed = []
+    nearest = ["--methods", "nearest futures", "--nearest-neighbours", "50", "--nearest-pace-floor", "0.3"]
+    result, _ = run_script(
+        "bench_eth_ucy.py", out, *root, "--scenes", "eth", "--reuse", *nearest, stdout=printed
+    )
+    assert ": reused " not in printed[0]
+    assert (result["results"][0]["neighbours"], result["results"][0]["pace_floor"]) == (50, 0.3)
     proc = subprocess.run(
         [*cmd[:-2], "--residual", "--methods", "sfm"], capture_output=True, text=True, timeout=120, cwd=REPO
     )
@@ -350,6 +371,51 @@ def test_representative_samples_cover_every_cluster_with_a_sample_of_it():
         representative_samples(paths, 15)
 
 
+def test_nearest_futures_give_back_the_futures_that_followed_the_nearest_prefixes():
+    """Three futures (left, straight, right) each seen five times after one straight prefix, and
+    thirty windows after a zig-zag one: the straight prefix, anywhere and in any heading, gets the
+    three futures back, turned and moved with it (best of three: 0); the zig-zag's never enter."""
+    t = torch.arange(L, dtype=torch.float32) - (OBS - 1)  # the anchor at 0
+    straight = torch.stack([t, torch.zeros(L)])  # (C, L), one unit a step along x
+    futures = [straight.clone() for _ in range(3)]
+    for bend, f in zip((-0.3, 0.0, 0.3), futures, strict=True):
+        f[1, OBS:] = bend * t[OBS:] ** 2 / 4
+    zigzag = straight.clone()
+    zigzag[1] = torch.tensor([0.0, 1.0] * (L // 2))
+    zigzag[1] -= zigzag[1, OBS - 1].item()
+    windows = torch.stack([f for f in futures for _ in range(5)] + [zigzag + 0.01 * k for k in range(30)])
+    nf = NearestFutures(OBS, L - OBS, neighbours=15, pace_floor=0.1).fit(windows)
+    turn, shift = torch.tensor([0.7]), torch.tensor([3.0, -2.0])
+    moved = rotate_plane(torch.stack(futures), turn.expand(3)) + shift[:, None]
+    got = nf.predict(moved[:1, :, :OBS], num_samples=3)[0]  # (3, C, T_pred)
+    for truth in moved[..., OBS:]:
+        assert (got - truth).norm(dim=1).mean(-1).min() < 1e-4, (
+            "each future comes back, in the prefix's frame"
+        )
+    faster = nf.predict(2 * moved[:1, :, :OBS], num_samples=3)[0]  # twice the pace, twice the move
+    torch.testing.assert_close(faster, 2 * got, atol=1e-4, rtol=0)
+
+
+def test_nearest_futures_check_their_input():
+    nf = NearestFutures(OBS, L - OBS, neighbours=4)
+    windows = curves(6)
+    with pytest.raises(ValueError, match="not fitted"):
+        nf.predict(windows[..., :OBS])
+    with pytest.raises(ValueError, match=r"training windows must be \(N, C >= 2, 20\)"):
+        nf.fit(windows[..., :OBS])
+    bad = windows.clone()
+    bad[0, 0, 3] = float("nan")
+    with pytest.raises(ValueError, match="NaN"):
+        nf.fit(bad)
+    nf.fit(windows)
+    with pytest.raises(ValueError, match=r"num_samples must be in 1\.\.4"):
+        nf.predict(windows[..., :OBS], num_samples=5)
+    with pytest.raises(ValueError, match="coordinates"):
+        nf.predict(torch.zeros(1, 3, OBS))
+    with pytest.raises(ValueError, match="pace_floor > 0"):
+        NearestFutures(OBS, L - OBS, pace_floor=0.0)
+
+
 def test_forecaster_pool_keeps_representatives_of_its_draws():
     """``pool`` draws that many forecasts and keeps ``num_samples`` of them, each one of the draws."""
     f = dense_forecaster(sample_steps=2)
@@ -384,6 +450,7 @@ def test_first_distinct_keeps_distinct_draws_in_order_then_the_repeats():
 def test_bench_rescores_saved_models_when_only_the_sampling_changes(shared_data, tmp_path):
     """Another temperature grid re-scores the models saved by the first run: no training again."""
     out, args = tmp_path / "b2", ["--root", str(shared_data / "eth_ucy"), "--scenes", "eth", "--reuse"]
+    args += ["--methods", *sorted(METHODS)]  # the methods with a model
     first, _ = run_script("bench_eth_ucy.py", out, *args)
     assert sorted(p.name for p in (out / "models").glob("*.pt")) == ["eth__dense.pt", "eth__sfm.pt"]
     fitted = [r for r in first["results"] if r["method"] != "constant velocity"]
