@@ -630,6 +630,7 @@ class Forecaster:
         per_pace: bool = False,
         fixed_noise: bool = False,
         sequence_gradient: str | None = None,
+        targets: Tensor | None = None,
     ) -> list[dict[str, float]]:
         """After :meth:`fit`: train the sampler on its own best of ``k`` draws (physical windows
         ``(N, C, T_obs + T_pred)``).
@@ -658,6 +659,11 @@ class Forecaster:
         sampler tuned on fixed draws before goes on with them.
         ``sequence_gradient`` (a sequence flow's; default the config's) says how its chain passes
         the gradient (``SFMModelConfig.sequence_gradient``), and becomes the config's.
+        ``targets`` ``(N, J, C, T_pred)``: futures each training window's draws answer for in place
+        of its own future (physical units; e.g. its own future and a teacher's forecasts of its
+        prefix, as MoFlow's one-step student is distilled from its teacher's samples by IMLE): the
+        loss is the mean over a window's ``J`` targets of the draw nearest each (``min_k ADE + min_k
+        FDE`` per target), so ``J`` futures pull ``J`` draws, where the window's own future pulls one.
 
         Measured on B2 (``docs/benchmarks.md``, 600 steps at lr 2e-4 after the pace table's fits):
         sfm's average falls from 0.341/0.587 to 0.313/0.542 m (ETH, UNIV and ZARA1 better, HOTEL
@@ -700,6 +706,17 @@ class Forecaster:
             raise ValueError(
                 "per_pace measures distances in each walker's pace: make the Forecaster with pace=True"
             )
+        if targets is not None:
+            if targets.dim() != 4 or (len(targets), *targets.shape[2:]) != (
+                len(windows),
+                c.channels,
+                self.pred_len,
+            ):
+                raise ValueError(
+                    f"targets must be (N, J, {c.channels}, {self.pred_len}) with N = {len(windows)} training "
+                    f"windows, got {tuple(targets.shape)}"
+                )
+            check_finite("targets", targets)
         if neighbours is not None and len(neighbours) != len(windows):
             raise ValueError(
                 f"neighbours must hold one row per training window ({len(windows)}), got {len(neighbours)}"
@@ -723,19 +740,24 @@ class Forecaster:
         def loss_fn(step: int):
             idx = torch.randint(len(windows), (batch_size,), generator=gen)
             w, around = windows[idx], None if neighbours is None else neighbours[idx]
+            truth = w[:, None, :, self.obs_len :] if targets is None else targets[idx]  # (B, J, C, T_pred)
             if rotate:
                 anchor = w[:, :, self.anchor_index, None]
                 turn = torch.rand(batch_size, generator=turns) * 2 * math.pi
                 w = rotate_plane(w - anchor, turn) + anchor
+                j = truth.shape[1]  # the targets turn about the same anchor
+                turned = rotate_plane((truth - anchor[:, None]).flatten(0, 1), turn.repeat_interleave(j))
+                truth = turned.view(truth.shape) + anchor[:, None]
                 if around is not None:  # the neighbours turn about the same anchor
                     rel = (around - anchor[:, None]).flatten(0, 1)
                     turned = rotate_plane(rel, turn.repeat_interleave(around.shape[1]))
                     around = turned.view(around.shape) + anchor[:, None]
             futures = self.draw(w[..., : self.obs_len], k, neighbours=around, grad=True)
-            dist = (futures - w[:, None, :, self.obs_len :]).pow(2).sum(2).clamp(min=1e-12).sqrt()
+            # (B, K, J, T_pred): every draw's distance to every target at every step
+            dist = (futures[:, :, None] - truth[:, None]).pow(2).sum(3).clamp(min=1e-12).sqrt()
             if per_pace:
-                dist = dist / self.canonical(w[..., : self.obs_len])[1][:, None, None]
-            min_ade, min_fde = dist.mean(-1).amin(1), dist[..., -1].amin(1)
+                dist = dist / self.canonical(w[..., : self.obs_len])[1][:, None, None, None]
+            min_ade, min_fde = dist.mean(-1).amin(1).mean(-1), dist[..., -1].amin(1).mean(-1)
             return min_ade + min_fde, {"min_ade": min_ade, "min_fde": min_fde}
 
         try:

@@ -100,6 +100,13 @@ def add_common_args(p: argparse.ArgumentParser, default_steps: int = 3000) -> No
     )
     p.add_argument("--tune-batch-size", type=int, default=32, help="windows per step of --tune-steps")
     p.add_argument(
+        "--tune-nearest",
+        action="store_true",
+        help="--tune-steps pulls a window's draws towards its own future and the 'nearest futures' "
+        "forecasts of its prefix (their setting picked on val), not towards its own future alone "
+        "(Forecaster.tune_best_of(targets=...))",
+    )
+    p.add_argument(
         "--tune-per-pace",
         action="store_true",
         help="with --pace: --tune-steps measures each window's misses in its walker's own pace, not metres",
@@ -296,6 +303,11 @@ def settings(args: argparse.Namespace) -> dict:
             cfg["tune"]["fixed_noise"] = True
         if args.tune_sequence_gradient:  # as above
             cfg["tune"]["sequence_gradient"] = args.tune_sequence_gradient
+        if args.tune_nearest:  # as above; the teacher's grid is part of what the tuned model depends on
+            cfg["tune"]["nearest"] = {
+                "neighbours": args.nearest_neighbours,
+                "pace_floor": args.nearest_pace_floor,
+            }
     return cfg
 
 
@@ -561,7 +573,7 @@ def evaluate_method(
         a, f, n, spread = row.pop("scores")
     else:
         forecaster, fitted = fitted_forecaster(
-            method, train, obs, args, cfg, frame, saved_model, around, overrides
+            method, train, val, obs, args, cfg, frame, saved_model, around, overrides
         )
         row.update(fitted)
         temperatures = list(dict.fromkeys(args.temperature))
@@ -630,14 +642,11 @@ def evaluate_method(
     return row
 
 
-def nearest_futures(
-    train: Tensor, val: Tensor, test: Tensor, obs: int, args: argparse.Namespace, progress: bool, label: str
-) -> dict:
-    """The ``nearest futures`` row's settings, picked on ``val`` from ``--nearest-neighbours`` x
-    ``--nearest-pace-floor`` by best-of-K minADE, and its per-window scores on ``test`` (``scores``)."""
-    grid = [
-        (n, f) for f in dict.fromkeys(args.nearest_pace_floor) for n in dict.fromkeys(args.nearest_neighbours)
-    ]
+def pick_nearest(
+    train: Tensor, val: Tensor, obs: int, args: argparse.Namespace, grid: dict
+) -> tuple[NearestFutures, dict[str, float]]:
+    """:class:`NearestFutures` on ``train`` with the setting of ``grid`` (``{"neighbours": [...],
+    "pace_floor": [...]}``) of the best best-of-K minADE on ``val``, and every setting's score."""
 
     def made(n: int, f: float) -> NearestFutures:
         return NearestFutures(obs, train.shape[-1] - obs, n, f, chunk=args.eval_batch).fit(train)
@@ -645,20 +654,30 @@ def nearest_futures(
     def name(n: int, f: float) -> str:
         return f"neighbours {n}, pace floor {f}"
 
+    settings = [(n, f) for f in dict.fromkeys(grid["pace_floor"]) for n in dict.fromkeys(grid["neighbours"])]
     score = {}
-    if len(grid) > 1 and len(val):
-        for n, f in grid:
+    if len(settings) > 1 and len(val):
+        for n, f in settings:
             score[name(n, f)] = float(
                 best_of(made(n, f), val, obs, args.samples, args.eval_batch, 0)[0].mean()
             )
-    n, f = min(grid, key=lambda nf: score.get(name(*nf), 0.0))
+    return made(*min(settings, key=lambda nf: score.get(name(*nf), 0.0))), score
+
+
+def nearest_futures(
+    train: Tensor, val: Tensor, test: Tensor, obs: int, args: argparse.Namespace, progress: bool, label: str
+) -> dict:
+    """The ``nearest futures`` row's settings, picked on ``val`` from ``--nearest-neighbours`` x
+    ``--nearest-pace-floor`` by best-of-K minADE, and its per-window scores on ``test`` (``scores``)."""
+    grid = {"neighbours": args.nearest_neighbours, "pace_floor": args.nearest_pace_floor}
+    nearest, score = pick_nearest(train, val, obs, args, grid)
     start = time.perf_counter()
-    scores = best_of(made(n, f), test, obs, args.samples, args.eval_batch, 0, progress=progress, desc=label)
+    scores = best_of(nearest, test, obs, args.samples, args.eval_batch, 0, progress=progress, desc=label)
     return {
         "train_s": 0.0,
         "eval_s": time.perf_counter() - start,
-        "neighbours": n,
-        "pace_floor": f,
+        "neighbours": nearest.neighbours,
+        "pace_floor": nearest.pace_floor,
         "val_min_ade": score,
         "guidance": None,
         "samples": args.samples,
@@ -669,6 +688,7 @@ def nearest_futures(
 def fitted_forecaster(
     method: str,
     train: Tensor,
+    val: Tensor,
     obs: int,
     args: argparse.Namespace,
     cfg: dict,
@@ -682,7 +702,9 @@ def fitted_forecaster(
 
     The fitted model is saved at ``saved_model[0]`` with the settings that do not include the
     tuning, the tuned one beside it (``<stem>.tuned.pt``) with all of them, so a run that adds or
-    changes the tuning starts from the fitted model instead of fitting it again."""
+    changes the tuning starts from the fitted model instead of fitting it again. With
+    ``cfg["tune"]["nearest"]`` the tuning's targets are each training window's own future and the
+    ``nearest futures`` forecasts of its prefix (:func:`pick_nearest` on ``val``)."""
     progress = not args.no_progress
     tune = cfg.get("tune")
     tuned_model = None
@@ -741,6 +763,16 @@ def fitted_forecaster(
         f"[{method}] tuning the sampler on its best of {tune['k']} draws, {tune['steps']} steps", flush=True
     )
     start = time.perf_counter()
+    targets, teacher = None, {}
+    if tune.get("nearest"):
+        nearest, _ = pick_nearest(train, val, obs, args, tune["nearest"])
+        taught = nearest.predict(train[..., :obs], tune["k"])  # a window's neighbours include itself
+        targets = torch.cat([train[:, None, :, obs:], taught], 1)
+        teacher = {"tune_nearest": {"neighbours": nearest.neighbours, "pace_floor": nearest.pace_floor}}
+        print(
+            f"[{method}] tuning towards each prefix's nearest futures too ({teacher['tune_nearest']})",
+            flush=True,
+        )
     history = forecaster.tune_best_of(
         train,
         tune["steps"],
@@ -755,6 +787,7 @@ def fitted_forecaster(
         per_pace=tune.get("per_pace", False),
         fixed_noise=tune.get("fixed_noise", False),
         sequence_gradient=tune.get("sequence_gradient"),
+        targets=targets,
     )
     window = min(100, len(history))
     fitted = {
@@ -763,6 +796,7 @@ def fitted_forecaster(
         # the min-of-K loss (metres) over the first and the last steps: what the tuning gained in training
         "tune_first_loss_mean": sum(r["loss"] for r in history[:window]) / window,
         "tune_last_loss_mean": sum(r["loss"] for r in history[-window:]) / window,
+        **teacher,
     }
     if tuned_model is not None:
         forecaster.save(tuned_model[0], training=tuned_model[1], **fitted)
@@ -788,7 +822,7 @@ def load_fitted(saved_model: tuple[Path, dict] | None) -> tuple[Forecaster | Non
     if extra.get("training") != saved_model[1]:
         return None, {}
     kept = ("train_s", "first_loss", "final_loss", "last_loss_mean", "best_loss_mean", "trained_lr")
-    kept += ("tune_s", "tune_first_loss_mean", "tune_last_loss_mean")
+    kept += ("tune_s", "tune_first_loss_mean", "tune_last_loss_mean", "tune_nearest")
     return forecaster, {k: extra[k] for k in kept if k in extra}  # older files lack the means
 
 

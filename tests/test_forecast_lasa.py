@@ -1,5 +1,7 @@
 """Fitting real LASA handwriting: the loss falls and held-out forecasts beat constant velocity."""
 
+import math
+
 import pytest
 import torch
 from torch import Tensor
@@ -483,3 +485,47 @@ def test_best_of_k_tuning_turns_the_neighbours_with_their_window(lasa_windows):
     )
     with pytest.raises(ValueError, match="one row per training window"):
         f.tune_best_of(train, steps=1, neighbours=nb[:5])
+
+
+def test_best_of_k_tuning_towards_targets_averages_the_nearest_draw_over_them(lasa_windows):
+    """``targets``: with each window's own future as its one target the tuning is the default one,
+    step for step; with J targets a step's loss is the mean over them of the nearest draw's ADE +
+    FDE (recomputed from the draws the step made), the targets turned with their window."""
+    train, _ = lasa_windows
+    losses = {}
+    for name, targets in (("default", None), ("own future", train[:, None, :, 8:])):
+        torch.manual_seed(0)
+        f = tiny_fitted(train, "dense")
+        history = f.tune_best_of(
+            train, steps=3, k=3, batch_size=4, sample_steps=2, progress=False, targets=targets
+        )
+        losses[name] = [r["loss"] for r in history]
+    assert losses["default"] == losses["own future"]
+    offset = torch.tensor([1.0, -2.0])[:, None]
+    targets = torch.stack([train[..., 8:], train[..., 8:] + offset], 1)  # (N, 2, C, T_pred)
+    torch.manual_seed(0)
+    f = tiny_fitted(train, "dense")
+    drawn, draw = [], f.draw
+
+    def recording_draw(observed, k, neighbours=None, grad=False):
+        drawn.append(draw(observed, k, neighbours=neighbours, grad=grad))
+        return drawn[-1]
+
+    f.draw = recording_draw
+    history = f.tune_best_of(
+        train, steps=1, k=3, batch_size=4, sample_steps=2, rotate=True, progress=False, targets=targets
+    )
+    idx = torch.randint(len(train), (4,), generator=torch.Generator().manual_seed(1))  # its first batch
+    turn = torch.rand(4, generator=torch.Generator().manual_seed(2)) * 2 * math.pi  # and its turns
+    anchor = train[idx, :, 7:8]
+    turned = rotate_plane((targets[idx] - anchor[:, None]).flatten(0, 1), turn.repeat_interleave(2))
+    truth = turned.view(4, 2, 2, 12) + anchor[:, None]
+    dist = (drawn[0].detach()[:, :, None] - truth[:, None]).norm(dim=3)  # (B, K, J, T_pred)
+    expected = dist.mean(-1).amin(1).mean(-1) + dist[..., -1].amin(1).mean(-1)
+    assert history[0]["loss"] == pytest.approx(float(expected.mean()), rel=1e-5)
+    with pytest.raises(ValueError, match=r"targets must be \(N, J, 2, 12\)"):
+        f.tune_best_of(train, steps=1, targets=targets[:5])
+    bad = targets.clone()
+    bad[0, 1, 0, 3] = float("nan")
+    with pytest.raises(ValueError, match="targets holds NaN"):
+        f.tune_best_of(train, steps=1, targets=bad)
