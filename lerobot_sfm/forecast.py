@@ -124,7 +124,8 @@ class NearestFutures:
     :func:`kmeans` of those futures gives the K forecasts, turned and scaled back into the prefix's
     own frame. Nothing is learned and no future of the forecast window is read; the forecasts are
     deterministic. What it measures: how far the demonstrated futures of similar prefixes, kept as
-    they are, already go under best-of-K (B2, ``docs/benchmarks.md``).
+    they are, already go under best-of-K (B2, ``docs/benchmarks.md``; the defaults are the setting
+    B2's validation windows pick most often, on pedestrians in metres at 2.5 frames a second).
     """
 
     def __init__(
