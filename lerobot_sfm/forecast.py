@@ -631,7 +631,7 @@ class Forecaster:
         per_pace: bool = False,
         fixed_noise: bool = False,
         sequence_gradient: str | None = None,
-        targets: Tensor | None = None,
+        targets: Callable[[Tensor], Tensor] | None = None,
     ) -> list[dict[str, float]]:
         """After :meth:`fit`: train the sampler on its own best of ``k`` draws (physical windows
         ``(N, C, T_obs + T_pred)``).
@@ -660,11 +660,13 @@ class Forecaster:
         sampler tuned on fixed draws before goes on with them.
         ``sequence_gradient`` (a sequence flow's; default the config's) says how its chain passes
         the gradient (``SFMModelConfig.sequence_gradient``), and becomes the config's.
-        ``targets`` ``(N, J, C, T_pred)``: futures each training window's draws answer for in place
-        of its own future (physical units; e.g. its own future and a teacher's forecasts of its
-        prefix, as MoFlow's one-step student is distilled from its teacher's samples by IMLE): the
-        loss is the mean over a window's ``J`` targets of the draw nearest each (``min_k ADE + min_k
-        FDE`` per target), so ``J`` futures pull ``J`` draws, where the window's own future pulls one.
+        ``targets`` maps a batch of training windows ``(B, C, T_obs + T_pred)`` to the futures ``(B, J,
+        C, T_pred)`` their draws answer for in place of each window's own future (physical units; e.g.
+        its own future and a teacher's forecasts of its prefix, as MoFlow's one-step student is
+        distilled from its teacher's samples by IMLE; called on each batch before it is turned, so
+        a teacher costs only the windows the tuning visits): the loss is the mean over a window's
+        ``J`` targets of the draw nearest each (``min_k ADE + min_k FDE`` per target), so ``J``
+        futures pull ``J`` draws, where the window's own future pulls one.
 
         Measured on B2 (``docs/benchmarks.md``, 600 steps at lr 2e-4 after the pace table's fits):
         sfm's average falls from 0.341/0.587 to 0.313/0.542 m (ETH, UNIV and ZARA1 better, HOTEL
@@ -707,17 +709,8 @@ class Forecaster:
             raise ValueError(
                 "per_pace measures distances in each walker's pace: make the Forecaster with pace=True"
             )
-        if targets is not None:
-            if targets.dim() != 4 or (len(targets), *targets.shape[2:]) != (
-                len(windows),
-                c.channels,
-                self.pred_len,
-            ):
-                raise ValueError(
-                    f"targets must be (N, J, {c.channels}, {self.pred_len}) with N = {len(windows)} training "
-                    f"windows, got {tuple(targets.shape)}"
-                )
-            check_finite("targets", targets)
+        if targets is not None:  # the first window's, to refuse a bad teacher before anything changes
+            self._check_targets(targets(windows[:1]), 1)
         if neighbours is not None and len(neighbours) != len(windows):
             raise ValueError(
                 f"neighbours must hold one row per training window ({len(windows)}), got {len(neighbours)}"
@@ -741,7 +734,9 @@ class Forecaster:
         def loss_fn(step: int):
             idx = torch.randint(len(windows), (batch_size,), generator=gen)
             w, around = windows[idx], None if neighbours is None else neighbours[idx]
-            truth = w[:, None, :, self.obs_len :] if targets is None else targets[idx]  # (B, J, C, T_pred)
+            truth = w[:, None, :, self.obs_len :] if targets is None else targets(w)  # (B, J, C, T_pred)
+            if targets is not None:
+                self._check_targets(truth, batch_size)
             if rotate:
                 anchor = w[:, :, self.anchor_index, None]
                 turn = torch.rand(batch_size, generator=turns) * 2 * math.pi
@@ -770,6 +765,15 @@ class Forecaster:
                 p.requires_grad_(True)
         self.model.eval()
         return history
+
+    def _check_targets(self, targets: Tensor, windows: int) -> None:
+        shape = (windows, self.config.channels, self.pred_len)
+        if targets.dim() != 4 or (len(targets), *targets.shape[2:]) != shape:
+            raise ValueError(
+                f"targets must map {windows} windows to ({windows}, J, {shape[1]}, {shape[2]}) futures, "
+                f"got {tuple(targets.shape)}"
+            )
+        check_finite("targets", targets)
 
     def save(self, path: str | Path, **extra: object) -> None:
         """Write the fitted forecaster (method, split, frame, scale, config, weights) to one file.

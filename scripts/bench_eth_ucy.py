@@ -766,8 +766,10 @@ def fitted_forecaster(
     targets, teacher = None, {}
     if tune.get("nearest"):
         nearest, _ = pick_nearest(train, val, obs, args, tune["nearest"])
-        taught = nearest.predict(train[..., :obs], tune["k"])  # a window's neighbours include itself
-        targets = torch.cat([train[:, None, :, obs:], taught], 1)
+
+        def targets(w: Tensor) -> Tensor:  # a training window's own prefix is among its neighbours
+            return torch.cat([w[:, None, :, obs:], nearest.predict(w[..., :obs], tune["k"])], 1)
+
         teacher = {"tune_nearest": {"neighbours": nearest.neighbours, "pace_floor": nearest.pace_floor}}
         print(
             f"[{method}] tuning towards each prefix's nearest futures too ({teacher['tune_nearest']})",

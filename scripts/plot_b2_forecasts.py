@@ -6,6 +6,9 @@ evenly spread ones), each model's draws in its own colour so their spreads can b
 
     .venv/bin/python scripts/plot_b2_forecasts.py runs/b2_tune/eth/models/eth__sfm{,.tuned}.pt \\
         --scene eth --out docs/img/b2_eth_tuned.png
+
+``--nearest N FLOOR`` draws the ``nearest futures`` baseline beside them (``NearestFutures`` with N
+neighbours and that pace floor, on the scene's training windows), last.
 """
 
 from __future__ import annotations
@@ -22,7 +25,7 @@ REPO = Path(__file__).resolve().parents[1]
 def main(argv: list[str] | None = None) -> int:
     from lerobot_sfm import viz
     from lerobot_sfm.data.eth_ucy import FRAME_STEP, OBS, PRED, read_eth_ucy, tracks_to_windows
-    from lerobot_sfm.forecast import Forecaster
+    from lerobot_sfm.forecast import Forecaster, NearestFutures
     from lerobot_sfm.metrics import min_ade
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -34,13 +37,22 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--spread", action="store_true", help="evenly spread windows instead of the hardest")
     p.add_argument("--seed", type=int, default=7)
     p.add_argument("--labels", nargs="+", help="one legend name per model (default: the file names)")
+    p.add_argument(
+        "--nearest",
+        nargs=2,
+        metavar=("N", "FLOOR"),
+        help="also draw the nearest futures baseline with N neighbours and this pace floor (last)",
+    )
     args = p.parse_args(argv)
-    labels = args.labels or [path.name for path in args.models]
-    if len(labels) != len(args.models):
-        raise SystemExit(
-            f"--labels names {len(labels)} models, but {len(args.models)} were given: one name each"
-        )
-    windows = tracks_to_windows(read_eth_ucy(args.scene, "test", args.root), OBS + PRED, 1, FRAME_STEP)[0]
+    names = [path.name for path in args.models] + (["nearest futures"] if args.nearest else [])
+    labels = args.labels or names
+    if len(labels) != len(names):
+        raise SystemExit(f"--labels names {len(labels)} models, but {len(names)} are drawn: one name each")
+
+    def windows_of(split: str) -> torch.Tensor:
+        return tracks_to_windows(read_eth_ucy(args.scene, split, args.root), OBS + PRED, 1, FRAME_STEP)[0]
+
+    windows = windows_of("test")
     observed, future = windows[..., :OBS], windows[..., OBS:]
     loaded = []
     for path in args.models:
@@ -48,6 +60,9 @@ def main(argv: list[str] | None = None) -> int:
         if forecaster.neighbours:
             raise SystemExit(f"{path} reads neighbours: this picture draws forecasters without them")
         loaded.append((path, forecaster))
+    if args.nearest:
+        n, floor = int(args.nearest[0]), float(args.nearest[1])
+        loaded.append(("nearest futures", NearestFutures(OBS, PRED, n, floor).fit(windows_of("train"))))
     if args.spread:
         pick = torch.linspace(0, len(windows) - 1, args.panels).long()
     else:  # the first model's worst windows: where a change of sampler has the most to show

@@ -584,15 +584,45 @@ def test_bench_tunes_the_saved_fit_on_its_best_of_k_without_fitting_again(shared
     assert printed[0].count("tuning the sampler") == 2
     loaded, extra = Forecaster.load(out / "models" / "eth__dense.tuned.pt")
     assert extra["training"]["cfg"]["tune"]["fixed_noise"] and loaded.noise_bank.shape == (20, 2, 20)
+    # so is the nearest futures teacher: tuned again, the teacher's setting (picked on val) recorded
+    shutil.rmtree(out / "rows")
+    printed = []
+    taught, _ = run_script(
+        "bench_eth_ucy.py",
+        out,
+        *args,
+        "--tune-steps",
+        "5",
+        "--tune-nearest",
+        "--nearest-neighbours",
+        "30",
+        "60",
+        stdout=printed,
+    )
+    assert printed[0].count("nearest futures too") == 2
+    for row in taught["results"]:
+        assert row["tune_nearest"]["neighbours"] in (30, 60) and row["tune_nearest"]["pace_floor"] in (
+            0.2,
+            0.4,
+            0.6,
+        )
+        _, extra = Forecaster.load(out / "models" / f"eth__{row['method']}.tuned.pt")
+        assert extra["training"]["cfg"]["tune"]["nearest"]["neighbours"] == [30, 60]
     # the picture of the fitted and the tuned sampler's draws on the same windows
     models = [str(out / "models" / name) for name in ("eth__sfm.pt", "eth__sfm.tuned.pt")]
     cmd = [sys.executable, str(REPO / "scripts" / "plot_b2_forecasts.py"), *models, "--scene", "eth"]
     cmd += ["--root", str(shared_data / "eth_ucy"), "--panels", "2", "--out", str(tmp_path / "draws.png")]
+    nearest = ["--nearest", "50", "0.4"]  # and the nearest futures beside them
     proc = subprocess.run(
-        cmd + ["--labels", "fitted", "tuned"], capture_output=True, text=True, timeout=300, cwd=REPO
+        cmd + nearest + ["--labels", "fitted", "tuned", "lookup"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=REPO,
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
-    assert proc.stdout.count("m on the 2 windows drawn") == 2 and (tmp_path / "draws.png").stat().st_size > 0
+    assert proc.stdout.count("m on the 2 windows drawn") == 3 and (tmp_path / "draws.png").stat().st_size > 0
+    assert "nearest futures: minADE" in proc.stdout
     proc = subprocess.run(cmd + ["--labels", "fitted"], capture_output=True, text=True, timeout=300, cwd=REPO)
     assert proc.returncode != 0 and "one name each" in proc.stderr
 

@@ -493,7 +493,7 @@ def test_best_of_k_tuning_towards_targets_averages_the_nearest_draw_over_them(la
     FDE (recomputed from the draws the step made), the targets turned with their window."""
     train, _ = lasa_windows
     losses = {}
-    for name, targets in (("default", None), ("own future", train[:, None, :, 8:])):
+    for name, targets in (("default", None), ("own future", lambda w: w[:, None, :, 8:])):
         torch.manual_seed(0)
         f = tiny_fitted(train, "dense")
         history = f.tune_best_of(
@@ -502,7 +502,10 @@ def test_best_of_k_tuning_towards_targets_averages_the_nearest_draw_over_them(la
         losses[name] = [r["loss"] for r in history]
     assert losses["default"] == losses["own future"]
     offset = torch.tensor([1.0, -2.0])[:, None]
-    targets = torch.stack([train[..., 8:], train[..., 8:] + offset], 1)  # (N, 2, C, T_pred)
+
+    def targets(w):  # (B, 2, C, T_pred): each window's future, and the future moved
+        return torch.stack([w[..., 8:], w[..., 8:] + offset], 1)
+
     torch.manual_seed(0)
     f = tiny_fitted(train, "dense")
     drawn, draw = [], f.draw
@@ -518,14 +521,12 @@ def test_best_of_k_tuning_towards_targets_averages_the_nearest_draw_over_them(la
     idx = torch.randint(len(train), (4,), generator=torch.Generator().manual_seed(1))  # its first batch
     turn = torch.rand(4, generator=torch.Generator().manual_seed(2)) * 2 * math.pi  # and its turns
     anchor = train[idx, :, 7:8]
-    turned = rotate_plane((targets[idx] - anchor[:, None]).flatten(0, 1), turn.repeat_interleave(2))
+    turned = rotate_plane((targets(train[idx]) - anchor[:, None]).flatten(0, 1), turn.repeat_interleave(2))
     truth = turned.view(4, 2, 2, 12) + anchor[:, None]
     dist = (drawn[0].detach()[:, :, None] - truth[:, None]).norm(dim=3)  # (B, K, J, T_pred)
     expected = dist.mean(-1).amin(1).mean(-1) + dist[..., -1].amin(1).mean(-1)
     assert history[0]["loss"] == pytest.approx(float(expected.mean()), rel=1e-5)
-    with pytest.raises(ValueError, match=r"targets must be \(N, J, 2, 12\)"):
-        f.tune_best_of(train, steps=1, targets=targets[:5])
-    bad = targets.clone()
-    bad[0, 1, 0, 3] = float("nan")
+    with pytest.raises(ValueError, match=r"targets must map 1 windows to \(1, J, 2, 12\)"):
+        f.tune_best_of(train, steps=1, targets=lambda w: targets(w)[..., :5])
     with pytest.raises(ValueError, match="targets holds NaN"):
-        f.tune_best_of(train, steps=1, targets=bad)
+        f.tune_best_of(train, steps=1, targets=lambda w: targets(w) * float("nan"))
