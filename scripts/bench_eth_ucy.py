@@ -11,9 +11,11 @@ one pedestrian, 8 observed + 12 predicted, stride 1 (the version BENCHMARKS.md g
 test windows ETH 364, HOTEL 1197, UNIV 24334, ZARA1 2356, ZARA2 5910; ``--social-gan`` gives
 Social-GAN's version, the one MoFlow's released code scores its student on: docs/benchmarks.md). The min
 over the samples is taken separately for ADE and FDE. Methods, in the same run on the same windows:
-constant velocity (deterministic), sfm (``Forecaster(method="sfm")``) and the dense flow-matching
-ablation (``Forecaster(method="dense")``, the same flow network on coordinates, no primitives); sfm
-and dense share the network sizes, frame, steps and seed. Writes ``results.json`` and ``results.md``
+constant velocity (deterministic), nearest futures (no model: the k-means of the futures that
+followed the nearest training prefixes, ``NearestFutures``, its neighbours and pace floor picked on
+``val``), sfm (``Forecaster(method="sfm")``) and the dense flow-matching ablation
+(``Forecaster(method="dense")``, the same flow network on coordinates, no primitives); sfm and
+dense share the network sizes, frame, steps and seed. Writes ``results.json`` and ``results.md``
 under ``--out`` and prints the table, and keeps every fitted model in ``<out>/models`` (re-scored,
 not retrained, by a ``--reuse`` run that changes only the sampling: ``--guidance``, ``--temperature``,
 ``--samples``, ``--pool``). ``--pool N`` draws N samples per window and scores ``--samples``
@@ -21,7 +23,8 @@ representatives of them (k-means medoids; ``--keep distinct``: the first distinc
 without replacement; no ground truth is read). ``--tune-steps N`` then trains each fitted sampler
 N steps on its own best of ``--samples`` draws of the training windows (``Forecaster.tune_best_of``,
 the variety loss / IMLE objective; a fitted model saved by a run without it is tuned, not fitted
-again). Evaluation runs in chunks of ``--eval-batch`` windows (UNIV).
+again; ``--tune-nearest``: towards the nearest futures of each prefix too). Evaluation runs in
+chunks of ``--eval-batch`` windows (UNIV).
 
 The helpers below are shared with ``bench_3d.py`` and ``bench_ablations.py`` (same folder).
 """
