@@ -495,6 +495,30 @@ def test_bench_rescores_saved_models_when_only_the_sampling_changes(shared_data,
     printed = []
     run_script("bench_eth_ucy.py", out, *args, "--methods", "sfm", "--seed", "1", stdout=printed)
     assert "re-scoring" not in printed[0]
+    # the nearest futures composed by the saved sfm model's dictionary; a dense model has none
+    compose = [sys.executable, str(REPO / "scripts" / "compose_nearest_eth_ucy.py"), "--scene", "eth"]
+    compose += ["--root", str(shared_data / "eth_ucy"), "--windows", "3", "--neighbours", "30"]
+    result = tmp_path / "compose.json"
+    proc = subprocess.run(
+        [*compose, "--model", str(out / "models" / "eth__sfm.pt"), "--out", str(result)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=REPO,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    composed = json.loads(result.read_text())
+    assert [r["forecasts"] for r in composed["rows"]] == ["nearest futures", "composed by the model"]
+    assert composed["windows"] == 3 and composed["composition_miss_m"] > 0
+    assert all(math.isfinite(r["ade"]) and r["fde"] > 0 for r in composed["rows"])
+    proc = subprocess.run(
+        [*compose, "--model", str(out / "models" / "eth__dense.pt")],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=REPO,
+    )
+    assert proc.returncode != 0 and "needs sfm's dictionary" in proc.stderr
 
 
 def test_rescore_gives_a_saved_models_row_again_and_scores_other_euler_steps(shared_data, tmp_path):
