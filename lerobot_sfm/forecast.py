@@ -676,7 +676,9 @@ class Forecaster:
         A sequence flow with ``fixed_noise`` goes the other way, 0.305/0.495 to 0.318/0.543 (ETH
         and HOTEL worse, the rest within 5 %), and ``sequence_gradient="chain"`` (which sees that
         another atom's width moves every later onset) only narrows that: 2 % / 5 % closer than the
-        slots' on ETH, HOTEL and ZARA1, still further than untuned.
+        slots' on ETH, HOTEL and ZARA1, still further than untuned. With B2's ``nearest futures``
+        as ``targets`` beside each window's own future (``--tune-nearest``) both samplers end further
+        than tuned on their own futures (dense's ZARA1 0.250/0.487 against 0.223/0.416).
         """
         c = self.config
         if (
