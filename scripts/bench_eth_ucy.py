@@ -770,9 +770,12 @@ def fitted_forecaster(
     if tune.get("nearest"):
         nearest, _ = pick_nearest(train, val, obs, args, tune["nearest"])
 
-        def targets(w: Tensor) -> Tensor:  # a training window's own prefix is among its neighbours
+        def own_and_nearest_futures(
+            w: Tensor,
+        ) -> Tensor:  # a training window's prefix is among its neighbours
             return torch.cat([w[:, None, :, obs:], nearest.predict(w[..., :obs], tune["k"])], 1)
 
+        targets = own_and_nearest_futures
         teacher = {"tune_nearest": {"neighbours": nearest.neighbours, "pace_floor": nearest.pace_floor}}
         print(
             f"[{method}] tuning towards each prefix's nearest futures too ({teacher['tune_nearest']})",
