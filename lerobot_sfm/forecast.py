@@ -215,7 +215,7 @@ class Forecaster:
             but its forecasts are no better than with ``fit(rotate=True)``; with ``pace`` and the
             sequence flow, closer on ZARA1 and ZARA2 and further on ETH (the five-scene average
             0.305/0.501 to 0.313/0.530 m), while dense's average improves (0.298/0.525 to
-            0.289/0.508); hence off.
+            0.289/0.508); off by default, since sfm's average is worse.
         pace: divide every window's motion about its anchor by its observed prefix's pace (mean step
             length, :func:`lerobot_sfm.frames.pace`, over the training windows' mean pace, at least
             ``pace_floor``), and multiply every forecast back. The model then sees motion in
