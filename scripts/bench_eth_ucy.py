@@ -770,9 +770,8 @@ def fitted_forecaster(
     if tune.get("nearest"):
         nearest, _ = pick_nearest(train, val, obs, args, tune["nearest"])
 
-        def own_and_nearest_futures(
-            w: Tensor,
-        ) -> Tensor:  # a training window's prefix is among its neighbours
+        def own_and_nearest_futures(w: Tensor) -> Tensor:
+            # a training window's own prefix is among its neighbours, so the teacher sees its future too
             return torch.cat([w[:, None, :, obs:], nearest.predict(w[..., :obs], tune["k"])], 1)
 
         targets = own_and_nearest_futures
