@@ -376,9 +376,11 @@ def integrate(
     method: str = "euler",
     project: Callable[[Tensor, float], Tensor] | None = None,
     shift: float = 1.0,
+    start: float = 0.0,
 ) -> Tensor:
-    """Solve ``dZ/dt = v(Z, t)`` from ``t = 0`` to ``1`` in ``steps`` steps on :func:`time_grid`
-    (uniform unless ``shift`` moves it, as training's times were moved).
+    """Solve ``dZ/dt = v(Z, t)`` from ``t = start`` to ``1`` in ``steps`` steps on :func:`time_grid`
+    (uniform unless ``shift`` moves it, as training's times were moved), the grid squeezed onto
+    ``[start, 1]`` so that ``steps`` stays the number of network calls; ``z0`` is then ``Z_start``.
 
     ``euler`` costs one network call a step; ``heun`` (second order, trapezoidal) two.
     One Euler step is exactly the endpoint prediction ``R_flow`` at ``t = 0``.
@@ -389,7 +391,9 @@ def integrate(
         raise ValueError(f"steps must be >= 1, got {steps}")
     if method not in ("euler", "heun"):
         raise ValueError(f"unknown sampler {method!r}: use 'euler' or 'heun'")
-    z, times = z0, time_grid(steps, shift)
+    if not 0.0 <= start < 1.0:
+        raise ValueError(f"start must be in [0, 1) (the time the path starts from), got {start}")
+    z, times = z0, [start + (1.0 - start) * t for t in time_grid(steps, shift)]
     for now, next_time in zip(times[:-1], times[1:], strict=True):
         t, dt = torch.full((z.shape[0],), now, device=z.device, dtype=z.dtype), next_time - now
         v = velocity(z, t)

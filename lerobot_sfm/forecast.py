@@ -560,7 +560,12 @@ class Forecaster:
         samples per prefix and keeps ``num_samples`` of them: ``keep="representatives"`` k-means
         medoids (:func:`representative_samples`), ``"distinct"`` the first distinct draws
         (:func:`first_distinct`). ``neighbours`` ``(B, K, C, T_obs)``: the agents around each
-        prefix, for a forecaster made with ``neighbours > 0``.
+        prefix, for a forecaster made with ``neighbours > 0``. ``init`` ``(B, num_samples, C, T_pred)``
+        with ``init_time`` in ``(0, 1)``: a guessed future per sample (for instance
+        :class:`NearestFutures`' forecasts) that each sample's path starts from, at that time of the
+        flow's path (SDEdit's rule); the flow refines it for this prefix, and a higher ``init_time``
+        keeps more of it. For sfm the guess enters as the chain of atoms that says its whole window,
+        which then stands in for ``anchor_prefix``'s chain of the prefix alone.
         """
         self._check(observed, self.obs_len, "observed prefix")
         if keep not in KEEP:
@@ -590,12 +595,14 @@ class Forecaster:
         anchor_prefix: bool = True,
         neighbours: Tensor | None = None,
         grad: bool = False,
+        init: Tensor | None = None,
         **sampling,
     ) -> Tensor:
         """:meth:`predict`'s sampled futures ``(B, num_samples, C, T_pred)``, unchecked; with ``grad``,
         differentiable in the flow's (and the residual correction's) weights. A sampler tuned on
         fixed source draws (``noise_bank``) starts every window's samples from the first
-        ``num_samples`` of them, scaled by ``temperature`` as fresh draws would be."""
+        ``num_samples`` of them, scaled by ``temperature`` as fresh draws would be. ``init``: guessed
+        futures, one per sample, that the flow starts from at ``init_time`` (:meth:`predict`)."""
         if self.noise_bank is not None and "noise" not in sampling:
             bank = self.noise_bank
             if num_samples > len(bank):
@@ -607,8 +614,12 @@ class Forecaster:
             sampling["noise"] = scale * bank[:num_samples].to(observed).repeat(observed.shape[0], 1, 1)
         padded = torch.cat([observed, observed[..., -1:].expand(-1, -1, self.pred_len)], dim=-1)
         with torch.no_grad():
+            if init is not None:
+                sampling["init"] = self.flow_point(observed, init)
             y, valid, cond = self.encode(padded, neighbours)
-            if anchor_prefix:
+            # a guess's chain, inferred from its whole window, says the prefix already; the prefix's own
+            # chain fixed in the first slots would shift the guess's atoms off their steps
+            if anchor_prefix and not (init is not None and self.method == "sfm"):
                 if self.method == "sfm":
                     valid[:, self.obs_len :] = False
                     sampling["known"] = self.model.infer_placement(y, valid, sample=False)
@@ -618,6 +629,25 @@ class Forecaster:
                 sampling["known_mask"] = (steps < self.obs_len)[None, None].expand(len(y), 1, -1)
         gen = self.model.generate(cond, num_samples, grad=grad, **sampling)  # (B, S, C, L)
         return self.to_world(gen, observed)[..., self.obs_len :]
+
+    def flow_point(self, observed: Tensor, futures: Tensor) -> Tensor:
+        """Futures ``(B, S, C, T_pred)`` of the prefixes ``observed`` ``(B, C, T_obs)`` as points of the
+        flow's space ``(B * S, rows, L)``, samples of one prefix consecutive: for sfm the placement
+        the dictionary side infers for each whole window (which chain of atoms says it), for dense its
+        model-frame coordinates. What :func:`lerobot_sfm.model.sample_flow`'s ``init`` takes."""
+        b, c = observed.shape[:2]
+        if futures.dim() != 4 or futures.shape[0] != b or futures.shape[2:] != (c, self.pred_len):
+            raise ValueError(
+                f"init must be (B, num_samples, C, T_pred) = ({b}, S, {c}, {self.pred_len}) futures of the "
+                f"observed prefixes, got {tuple(futures.shape)}"
+            )
+        check_finite("init", futures)
+        s = futures.shape[1]
+        windows = torch.cat([observed[:, None].expand(-1, s, -1, -1), futures], -1).flatten(0, 1)
+        y, valid = self.to_model(windows)
+        if self.method == "sfm":
+            return self.model.infer_placement(y, valid, sample=False)
+        return y
 
     def tune_best_of(
         self,

@@ -407,6 +407,8 @@ def sample_flow(
     known_mask: Tensor | None = None,
     temperature: float = 1.0,
     snap: Callable[[Tensor, Tensor], Tensor] | None = None,
+    init: Tensor | None = None,
+    init_time: float = 0.0,
 ) -> tuple[Tensor, Tensor]:
     """Integrate a model's flow from ``Z_0`` to ``Z_1`` ``(B * num_samples, rows, L)``; also the mask
     ``(B * num_samples, 1, L)`` of the steps before ``valid_len``.
@@ -420,6 +422,11 @@ def sample_flow(
     (default ``L``). ``known`` ``(B, rows, L)`` with ``known_mask`` ``(B, 1, L)`` fixes those steps
     by replacement along the path (inpainting): after the last step they equal ``known`` exactly.
     Guidance (default ``config.guidance``) applies only with a context.
+
+    ``init`` ``(B * num_samples, rows, L)``: a guess of each sample's clean endpoint (for a forecaster,
+    a retrieved future written in the flow's space); the path then starts at ``t = init_time`` from
+    the point the training paths pass there, ``(1 - t) Z_0 + t init``, and the flow integrates the
+    rest (SDEdit's rule): ``init_time`` 0 ignores the guess, near 1 keeps it.
 
     ``snap(endpoint, inside)`` maps the flow's clean endpoint at each step to a point of the data's
     support (the tiling's nearest legal chain); every Euler step then heads for that point instead
@@ -445,6 +452,16 @@ def sample_flow(
         noise = temperature * c.sigma * torch.randn(*shape, device=device)
     elif noise.shape != shape:
         raise ValueError(f"noise must be (B * num_samples, {rows}, L) = {shape}, got {tuple(noise.shape)}")
+    z_start = noise
+    if init is not None:
+        if init.shape != shape:
+            raise ValueError(f"init must be (B * num_samples, {rows}, L) = {shape}, got {tuple(init.shape)}")
+        if not 0.0 <= init_time < 1.0:
+            raise ValueError(f"init_time must be in [0, 1) (0 ignores init), got {init_time}")
+        check_finite("init", init)
+        z_start = (1 - init_time) * noise + init_time * init.to(noise)
+    elif init_time:
+        raise ValueError("init_time is where the path from init starts: pass init too, or leave init_time 0")
     h = model.encode_context(cond)
     if h is not None:
         h = h.repeat_interleave(num_samples, dim=0)
@@ -503,7 +520,10 @@ def sample_flow(
             previous = endpoint(z, t, v).detach()
             return v
 
-    return integrate(fn, noise, steps or c.sample_steps, method, project, c.time_shift), inside
+    if init is not None and project is not None:
+        z_start = project(z_start, init_time)  # the known steps start on their own path, not the guess's
+    z = integrate(fn, z_start, steps or c.sample_steps, method, project, c.time_shift, init_time)
+    return z, inside
 
 
 def medoid(samples: Tensor) -> Tensor:
@@ -871,6 +891,8 @@ class SFMModel(nn.Module):
         ``valid_len``, ``batch_size``, ``known``, ``known_mask``, ``temperature``); here ``known``
         ``(B, M, L)`` placements with ``known_mask`` ``(B, 1, L)`` fix those onset columns (for
         instance the events that explain an observed prefix); the flow fills in the rest around them.
+        ``init`` ``(B * num_samples, M, L)`` placements guess each sample's chain (a retrieved
+        future's, :meth:`infer_placement`), and the path starts from it at ``init_time``.
 
         The tiling's chain can also be priced by the legality energy's continuity, in squared model
         units per unit of distance from the endpoint: ``continuity`` times ``||b_e - a_e'||^2`` of
@@ -928,6 +950,14 @@ class SFMModel(nn.Module):
                     )
                 if options.get("known") is not None and options.get("known_mask") is not None:
                     options = {**options, **self.known_sequence(options["known"], options["known_mask"])}
+                if options.get("init") is not None:  # placements in, the flow's atom sequences out
+                    init, m, length = options["init"], self.config.num_atoms, self.config.length
+                    if init.dim() != 3 or init.shape[1:] != (m, length):
+                        raise ValueError(
+                            f"init must be (B * num_samples, M, L) = (N, {m}, {length}) placements, "
+                            f"got {tuple(init.shape)}"
+                        )
+                    options = {**options, "init": sequence_points(chain_sequence(init, length), m)}
                 with self.dictionary.frozen():
                     z1, inside = sample_flow(self, self.flow_rows, cond, num_samples, **options)
                     events = self.sequence_events(z1)

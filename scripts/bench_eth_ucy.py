@@ -23,8 +23,10 @@ representatives of them (k-means medoids; ``--keep distinct``: the first distinc
 without replacement; no ground truth is read). ``--tune-steps N`` then trains each fitted sampler
 N steps on its own best of ``--samples`` draws of the training windows (``Forecaster.tune_best_of``,
 the variety loss / IMLE objective; a fitted model saved by a run without it is tuned, not fitted
-again; ``--tune-nearest``: towards the nearest futures of each prefix too). Evaluation runs in
-chunks of ``--eval-batch`` windows (UNIV).
+again; ``--tune-nearest``: towards the nearest futures of each prefix too). ``--from-nearest T``
+starts each of sfm's and dense's sampled paths at flow time T from one of the nearest futures'
+forecasts instead of from noise alone (SDEdit's rule; no retraining). Evaluation runs in chunks of
+``--eval-batch`` windows (UNIV).
 
 The helpers below are shared with ``bench_3d.py`` and ``bench_ablations.py`` (same folder).
 """
@@ -386,11 +388,15 @@ def best_of(
     pool: int | None = None,
     keep: str = "representatives",
     neighbours: Tensor | None = None,
+    init_from: NearestFutures | None = None,
+    init_time: float = 0.0,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Per-window minADE, minFDE, distinct forecasts (:func:`distinct_samples`) and the forecasts'
     spread at the horizon (:func:`endpoint_spread`, metres) ``(W,)`` of ``samples``;
     ``None`` is constant velocity; a :class:`NearestFutures` forecasts with nothing to sample.
-    ``neighbours``: the agents around each window, for a forecaster that reads them.
+    ``neighbours``: the agents around each window, for a forecaster that reads them. ``init_from``:
+    each sample's path starts from one of these nearest futures' forecasts at ``init_time``
+    (``Forecaster.predict(init=...)``).
 
     Sampling runs ``chunk`` windows at a time so that UNIV's 24334 windows x 20 samples fit; the
     seed is set once, so the numbers depend on (seed, chunk), not on anything run before.
@@ -406,6 +412,7 @@ def best_of(
         if isinstance(forecaster, NearestFutures):
             s = forecaster.predict(observed[i : i + chunk], samples)
         else:
+            init = None if init_from is None else init_from.predict(observed[i : i + chunk], samples)
             s = forecaster.predict(
                 observed[i : i + chunk],
                 samples,
@@ -414,6 +421,8 @@ def best_of(
                 pool=pool,
                 keep=keep,
                 neighbours=None if neighbours is None else neighbours[i : i + chunk],
+                init=init,
+                init_time=init_time,
             )
         ades.append(min_ade(s, future[i : i + chunk]))
         fdes.append(min_fde(s, future[i : i + chunk]))
@@ -511,6 +520,12 @@ def row_settings(
         made_by["keep"] = args.keep
     if method == "nearest futures":
         made_by["nearest"] = {"neighbours": args.nearest_neighbours, "pace_floor": args.nearest_pace_floor}
+    if getattr(args, "from_nearest", None) and method in ("sfm", "dense"):  # B2 only; as above
+        made_by["from_nearest"] = {
+            "init_time": args.from_nearest,
+            "neighbours": args.nearest_neighbours,
+            "pace_floor": args.nearest_pace_floor,
+        }
     return method_settings(json.loads(json.dumps(made_by)))
 
 
@@ -523,6 +538,7 @@ SAMPLING_SETTINGS = (
     "pool",
     "keep",
     "nearest",
+    "from_nearest",
 )
 
 
@@ -580,14 +596,22 @@ def evaluate_method(
         )
         row.update(fitted)
         temperatures = list(dict.fromkeys(args.temperature))
-        grid = [(g, t) for t in temperatures for g in dict.fromkeys(args.guidance)]
+        init_times = list(dict.fromkeys(getattr(args, "from_nearest", None) or [0.0]))
+        init_from = None
+        if init_times != [0.0]:  # the lookup the paths start from, its setting picked on val as its row's
+            lookup = {"neighbours": args.nearest_neighbours, "pace_floor": args.nearest_pace_floor}
+            init_from = pick_nearest(train, val, obs, args, lookup)[0]
+            row["from_nearest"] = {"neighbours": init_from.neighbours, "pace_floor": init_from.pace_floor}
+        grid = [(g, t, i) for i in init_times for t in temperatures for g in dict.fromkeys(args.guidance)]
 
-        def name(g: float, t: float) -> str | float:  # guidance alone while the temperature stays 1
+        def name(g: float, t: float, i: float) -> str | float:  # guidance alone while the rest stay off
+            if init_from is not None:
+                return f"guidance {g}, temperature {t}, from the nearest futures at t={i}"
             return g if temperatures == [1.0] else f"guidance {g}, temperature {t}"
 
         if len(grid) > 1 and len(val):
             score = {
-                name(g, t): float(
+                name(g, t, i): float(
                     best_of(
                         forecaster,
                         val,
@@ -600,14 +624,16 @@ def evaluate_method(
                         pool=args.pool,
                         keep=args.keep,
                         neighbours=around.get("val"),
+                        init_from=init_from,
+                        init_time=i,
                     )[0].mean()
                 )
-                for g, t in grid
+                for g, t, i in grid
             }
-            guidance, temperature = min(grid, key=lambda gt: score[name(*gt)])
+            guidance, temperature, init_time = min(grid, key=lambda gti: score[name(*gti)])
             row["val_min_ade"] = score
         else:
-            guidance, temperature = grid[0]
+            guidance, temperature, init_time = grid[0]
         start = time.perf_counter()
         a, f, n, spread = best_of(
             forecaster,
@@ -623,7 +649,11 @@ def evaluate_method(
             pool=args.pool,
             keep=args.keep,
             neighbours=around.get("test"),
+            init_from=init_from,
+            init_time=init_time,
         )
+        if init_from is not None:
+            row["init_time"] = init_time
         row.update(
             eval_s=time.perf_counter() - start,
             guidance=guidance,
@@ -903,8 +933,24 @@ def main(argv: list[str] | None = None) -> int:
         help="sfm and dense also read the observed prefixes of the K agents nearest each window's walker "
         "(Forecaster(neighbours=K)); 0: none",
     )
+    p.add_argument(
+        "--from-nearest",
+        type=float,
+        nargs="+",
+        default=None,
+        metavar="T",
+        help="sfm and dense start each sample's path at flow time T from one of the 'nearest futures' "
+        "forecasts (Forecaster.predict(init=..., init_time=T); the lookup's setting picked on val from "
+        "--nearest-neighbours x --nearest-pace-floor); one T picked on val with the guidance and "
+        "temperature; default: from noise",
+    )
     add_common_args(p)
     args = p.parse_args(argv)
+    if args.from_nearest is not None:
+        if not all(0 < t < 1 for t in args.from_nearest):
+            p.error(f"--from-nearest times must be in (0, 1) (0: from noise alone), got {args.from_nearest}")
+        if args.pool is not None:
+            p.error("--from-nearest gives each of the --samples paths its own start: it does not take --pool")
     package_versions()  # the code and packages this run starts with (read once)
     torch.set_num_threads(args.threads)
     cfg = settings(args)

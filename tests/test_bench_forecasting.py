@@ -273,6 +273,33 @@ def test_bench_eth_ucy_smoke(shared_data, tmp_path):
     assert all(f"| {m} |" in md for m in B2_METHODS)
 
 
+def test_bench_eth_ucy_starts_the_flows_from_the_nearest_futures_with_a_time_picked_on_val(
+    shared_data, tmp_path
+):
+    """``--from-nearest T ...``: sfm and dense sample from the lookup's forecasts, T picked on val with
+    the guidance; it is a sampling setting, so another T re-scores the saved models, untrained."""
+    out, root = tmp_path / "b2", ["--root", str(shared_data / "eth_ucy"), "--scenes", "eth"]
+    flows = ["--methods", "sfm", "dense", "--reuse"]
+    result, _ = run_script("bench_eth_ucy.py", out, *root, *flows, "--from-nearest", "0.5", "0.9")
+    for r in result["results"]:
+        assert r["init_time"] in (0.5, 0.9) and len(r["val_min_ade"]) == 4  # 2 guidance scales x 2 times
+        assert r["from_nearest"]["neighbours"] in (100, 200, 400, 800)
+        assert r["from_nearest"]["pace_floor"] in (0.2, 0.4, 0.6)
+        picked = f"guidance {r['guidance']}, temperature 1.0, from the nearest futures at t={r['init_time']}"
+        assert r["val_min_ade"][picked] == min(r["val_min_ade"].values())
+    printed = []
+    result, _ = run_script("bench_eth_ucy.py", out, *root, *flows, "--from-nearest", "0.7", stdout=printed)
+    assert printed[0].count("re-scoring the model saved") == 2 and ": reused " not in printed[0]
+    assert [r["init_time"] for r in result["results"]] == [0.7, 0.7]
+    for bad, says in (
+        (["--from-nearest", "1"], "must be in (0, 1)"),
+        (["--from-nearest", "0.5", "--pool", "40"], "--pool"),
+    ):
+        cmd = [sys.executable, str(REPO / "scripts" / "bench_eth_ucy.py"), "--smoke", "--out", str(out), *bad]
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120, cwd=REPO)
+        assert proc.returncode == 2 and says in proc.stderr, proc.stderr
+
+
 def test_bench_rows_are_reused_across_processes_and_only_with_the_same_settings(shared_data, tmp_path):
     """Scenes split over two processes, then one --reuse run assembles the table from their rows."""
     out, root = tmp_path / "b2", ["--root", str(shared_data / "eth_ucy")]

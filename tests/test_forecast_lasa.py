@@ -373,6 +373,43 @@ def test_best_of_k_tuning_lowers_the_held_out_best_of_k_error(lasa_windows, tmp_
         torch.testing.assert_close(loaded.predict(test[..., :8], 4), f.predict(test[..., :8], 4))
 
 
+@pytest.mark.parametrize("flow_space", ["placement", "sequence"])
+def test_sfm_started_near_the_end_from_guessed_futures_gives_their_composition(lasa_windows, flow_space):
+    """``predict(init=futures, init_time)`` enters each guess as the chain of atoms that says its whole
+    window: from near the end of the path a barely trained flow keeps that chain, so the forecasts
+    are the guesses' own compositions (``reconstruct``), one per sample, in order."""
+    train, test = lasa_windows
+    f = tiny_fitted(train, "sfm", placement="tiling", flow_space=flow_space)
+    observed, guesses = test[:3, :, :8], test[3:9, :, 8:].reshape(3, 2, 2, 12)
+    windows = torch.cat([observed[:, None].expand(-1, 2, -1, -1), guesses], -1).flatten(0, 1)
+    composed = f.reconstruct(windows)[0][..., 8:].view(3, 2, 2, 12)
+    seeded = f.predict(observed, 2, init=guesses, init_time=0.99, temperature=0.0)
+    torch.testing.assert_close(seeded, composed)
+    assert not torch.allclose(seeded, f.predict(observed, 2, temperature=0.0))  # the guess did it
+    with pytest.raises(ValueError, match=r"init must be \(B, num_samples, C, T_pred\) = \(3, S, 2, 12\)"):
+        f.predict(observed, 2, init=guesses[..., :11], init_time=0.5)
+
+
+def test_dense_started_from_guessed_futures_keeps_more_of_them_the_later_it_starts(lasa_windows):
+    """A fitted dense flow started at ``init_time`` from each window's own future lands nearer it than
+    from noise, and nearer the later it starts; a NaN guess is refused before any sampling."""
+    train, test = lasa_windows
+    torch.manual_seed(0)
+    f = Forecaster(2, 8, 12, method="dense", dim=32, depth=1)
+    f.fit(train, steps=300, batch_size=32, seed=0, progress=False)
+    observed, future = test[..., :8], test[..., 8:]
+    guesses = future[:, None].expand(-1, 4, -1, -1)
+    miss = {}
+    for t0 in (0.0, 0.5, 0.9):
+        torch.manual_seed(0)
+        init = dict(init=guesses, init_time=t0) if t0 else {}
+        miss[t0] = float(min_ade(f.predict(observed, 4, **init), future).mean())
+    assert miss[0.9] < miss[0.5] < miss[0.0], miss
+    assert miss[0.9] < 0.3 * miss[0.0], miss
+    with pytest.raises(ValueError, match="init holds NaN"):
+        f.predict(observed[:1], 4, init=guesses[:1].clone().fill_(float("nan")), init_time=0.5)
+
+
 @pytest.mark.parametrize("method", ["sfm", "dense"])
 def test_fixed_source_draws_start_every_window_and_scale_with_the_temperature(lasa_windows, method):
     """After ``tune_best_of(fixed_noise=True)`` every window's samples start from the same k draws:

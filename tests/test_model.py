@@ -450,6 +450,37 @@ def test_time_grid_is_uniform_unshifted_and_moves_towards_the_shifted_end():
         shift_time(u, 0.0)
 
 
+def test_a_path_started_from_a_guess_integrates_only_the_rest_of_the_flow():
+    """``integrate(start=t0)`` visits the grid squeezed onto ``[t0, 1]`` in as many calls as steps;
+    ``sample_flow(init=..., init_time=t0)`` starts there from ``(1 - t0) Z_0 + t0 init``, the point the
+    training paths pass at ``t0``: an untrained network (zero velocity) leaves the path on it."""
+    calls = []
+    z = integrate(
+        lambda z, t: calls.append(t[0].item()) or torch.ones_like(z), torch.zeros(2, 3), 4, start=0.6
+    )
+    assert torch.allclose(z, torch.full((2, 3), 0.4)) and calls == pytest.approx([0.6, 0.7, 0.8, 0.9])
+    with pytest.raises(ValueError, match=r"start must be in \[0, 1\)"):
+        integrate(lambda z, t: z, torch.zeros(1), 2, start=1.0)
+    torch.manual_seed(0)
+    model = DenseFlowModel(DenseFlowConfig(2, 16, cond_dim=4, dim=32, depth=1, heads=2)).eval()
+    cond, noise, init = torch.randn(3, 4), torch.randn(6, 2, 16), torch.randn(6, 2, 16)
+    z, _ = sample_flow(model, 2, cond, 2, noise=noise, init=init, init_time=0.75)
+    torch.testing.assert_close(z, 0.25 * noise + 0.75 * init)
+    # the known steps start on their own path, not on the guess's
+    known, mask = torch.randn(3, 2, 16), (torch.arange(16) < 4)[None, None].expand(3, 1, -1)
+    z, _ = sample_flow(
+        model, 2, cond, 2, noise=noise, init=init, init_time=0.75, known=known, known_mask=mask
+    )
+    torch.testing.assert_close(z[..., :4], known.repeat_interleave(2, 0)[..., :4])
+    torch.testing.assert_close(z[..., 4:], (0.25 * noise + 0.75 * init)[..., 4:])
+    with pytest.raises(ValueError, match=r"init must be \(B \* num_samples, 2, L\)"):
+        sample_flow(model, 2, cond, 2, init=init[:3])
+    with pytest.raises(ValueError, match="pass init too"):
+        sample_flow(model, 2, cond, 2, init_time=0.5)
+    with pytest.raises(ValueError, match=r"init_time must be in \[0, 1\)"):
+        sample_flow(model, 2, cond, 2, init=init, init_time=1.0)
+
+
 @pytest.mark.parametrize("make", FLOW_MODELS.values(), ids=FLOW_MODELS.keys())
 def test_time_shift_moves_training_times_and_the_sampler_grid_alike(make):
     x, cond = batch(b=256)
