@@ -8,7 +8,12 @@ evenly spread ones), each model's draws in its own colour so their spreads can b
         --scene eth --out docs/img/b2_eth_tuned.png
 
 ``--nearest N FLOOR`` draws the ``nearest futures`` baseline beside them (``NearestFutures`` with N
-neighbours and that pace floor, on the scene's training windows), last.
+neighbours and that pace floor, on the scene's training windows), last; ``--init-time T ...`` (one
+per model, 0: from noise) starts each model's draws at flow time T from that baseline's forecasts
+(``Forecaster.predict(init=...)``, as ``bench_eth_ucy.py --from-nearest`` samples)::
+
+    .venv/bin/python scripts/plot_b2_forecasts.py runs/b2_seq_heading_pace/models/zara1__sfm.pt{,} \
+        --nearest 100 0.4 --init-time 0 0.9 --scene zara1 --spread --out docs/img/b2_zara1_from_nearest.png
 """
 
 from __future__ import annotations
@@ -43,7 +48,22 @@ def main(argv: list[str] | None = None) -> int:
         metavar=("N", "FLOOR"),
         help="also draw the nearest futures baseline with N neighbours and this pace floor (last)",
     )
+    p.add_argument(
+        "--init-time",
+        type=float,
+        nargs="+",
+        help="one per model: start its draws at this flow time from the --nearest forecasts (0: from noise)",
+    )
     args = p.parse_args(argv)
+    init_times = args.init_time or [0.0] * len(args.models)
+    if len(init_times) != len(args.models) or not all(0 <= t < 1 for t in init_times):
+        raise SystemExit(
+            f"--init-time needs one time in [0, 1) per model ({len(args.models)}), got {init_times}"
+        )
+    if any(init_times) and not args.nearest:
+        raise SystemExit(
+            "--init-time starts the draws from the nearest futures' forecasts: pass --nearest N FLOOR"
+        )
     names = [path.name for path in args.models] + (["nearest futures"] if args.nearest else [])
     labels = args.labels or names
     if len(labels) != len(names):
@@ -72,9 +92,12 @@ def main(argv: list[str] | None = None) -> int:
         )
         pick = min_ade(first, future).argsort(descending=True)[: args.panels]
     drawn = {}
+    guesses = loaded[-1][1].predict(observed[pick], 20) if args.nearest else None
     for i, ((path, forecaster), label) in enumerate(zip(loaded, labels, strict=True)):
         torch.manual_seed(args.seed)
-        draws = forecaster.predict(observed[pick], 20)
+        t0 = init_times[i] if i < len(init_times) else 0.0  # the baseline itself samples nothing
+        init = dict(init=guesses, init_time=t0) if t0 else {}
+        draws = forecaster.predict(observed[pick], 20, **init)
         score = float(min_ade(draws, future[pick]).mean())
         drawn[f"{i + 1}: {label} ({score:.2f} m)"] = draws
         print(f"{path}: minADE {score:.3f} m on the {len(pick)} windows drawn", flush=True)

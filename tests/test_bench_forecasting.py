@@ -674,6 +674,16 @@ def test_bench_tunes_the_saved_fit_on_its_best_of_k_without_fitting_again(shared
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert proc.stdout.count("m on the 2 windows drawn") == 3 and (tmp_path / "draws.png").stat().st_size > 0
     assert "nearest futures: minADE" in proc.stdout
+    # the fitted model's draws from noise and from the lookup's forecasts: the second are another set
+    seeded = [*cmd[:2], models[0], models[0], *cmd[4:], *nearest]
+    proc = subprocess.run(
+        seeded + ["--init-time", "0", "0.9"], capture_output=True, text=True, timeout=300, cwd=REPO
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    scores = [line.split("minADE ")[1] for line in proc.stdout.splitlines() if "m on the 2 windows" in line]
+    assert len(scores) == 3 and scores[0] != scores[1], proc.stdout
+    proc = subprocess.run(cmd + ["--init-time", "0.9"], capture_output=True, text=True, timeout=300, cwd=REPO)
+    assert proc.returncode != 0 and "one time in [0, 1) per model" in proc.stderr
     proc = subprocess.run(cmd + ["--labels", "fitted"], capture_output=True, text=True, timeout=300, cwd=REPO)
     assert proc.returncode != 0 and "one name each" in proc.stderr
 
