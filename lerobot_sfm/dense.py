@@ -31,7 +31,7 @@ from .flow import (
     self_conditioning_input,
     shift_time,
 )
-from .model import check_batch, check_flow_draws, context_encoder, sample_flow
+from .model import check_batch, check_flow_draws, check_source_noise, context_encoder, sample_flow
 
 
 @dataclass
@@ -147,9 +147,15 @@ class DenseFlowModel(nn.Module):
         return self.velocity(z, t, h, drop, valid_len, previous)
 
     def loss(
-        self, x: Tensor, valid: Tensor | None = None, cond: Tensor | None = None
+        self,
+        x: Tensor,
+        valid: Tensor | None = None,
+        cond: Tensor | None = None,
+        noise: Tensor | None = None,
     ) -> tuple[Tensor, dict[str, Tensor]]:
         """Flow-matching MSE per trajectory ``(B,)`` over valid steps, and its parts (each ``(B,)``).
+        ``noise`` ``(B, C, L)`` fixes each trajectory's source draw ``Z_0``, as
+        :meth:`lerobot_sfm.model.SFMModel.loss`'s does.
 
         ``endpoint`` is the squared error of the one-step estimate ``Z_t + (1 - t) v`` against
         ``x``: the dense counterpart of ``psi_rec``, logged only.
@@ -159,10 +165,11 @@ class DenseFlowModel(nn.Module):
         b = x.shape[0]
         valid = torch.ones(b, c.length, dtype=torch.bool, device=x.device) if valid is None else valid.bool()
         draws = c.flow_draws
-        x, valid, h = repeat_draws(draws, x, valid, self.encode_context(cond))
+        check_source_noise(noise, x.shape)
+        x, valid, h, noise = repeat_draws(draws, x, valid, self.encode_context(cond), noise)
         mask = valid[:, None].to(x.dtype)
         count = valid.sum(-1).clamp(min=1) * c.channels
-        z0 = c.sigma * torch.randn_like(x)
+        z0 = c.sigma * torch.randn_like(x) if noise is None else noise.to(x)
         t = shift_time(torch.rand(b * draws, device=x.device), c.time_shift)
         z_t, v_target = interpolate(z0, x, t)
         drop = torch.rand(b * draws, device=x.device) < c.p_uncond if h is not None else None

@@ -28,6 +28,7 @@ from .placement import SEQUENCE_GRADIENTS
 from .train import diverged, fit
 
 METHODS = ("sfm", "dense")
+TUNE_PULLS = ("gradient", "coupling")  # how tune_best_of pulls each window's nearest draw to its truth
 # With ``pace``, a walker standing still would have its jitter blown up to a full walk; windows
 # slower than this fraction of the training windows' mean pace are scaled as if at that fraction.
 # (A walker who starts off from standing still is still blown up by up to 1 / floor.)
@@ -604,14 +605,8 @@ class Forecaster:
         ``num_samples`` of them, scaled by ``temperature`` as fresh draws would be. ``init``: guessed
         futures, one per sample, that the flow starts from at ``init_time`` (:meth:`predict`)."""
         if self.noise_bank is not None and "noise" not in sampling:
-            bank = self.noise_bank
-            if num_samples > len(bank):
-                raise ValueError(
-                    f"this sampler was tuned on {len(bank)} fixed source draws (tune_best_of(fixed_noise=True)): "
-                    f"ask for at most {len(bank)} samples, not {num_samples}"
-                )
-            scale = sampling.pop("temperature", 1.0) * self.config.sigma
-            sampling["noise"] = scale * bank[:num_samples].to(observed).repeat(observed.shape[0], 1, 1)
+            temperature = sampling.pop("temperature", 1.0)
+            sampling["noise"] = self.source_draws(len(observed), num_samples, temperature).to(observed)
         padded = torch.cat([observed, observed[..., -1:].expand(-1, -1, self.pred_len)], dim=-1)
         with torch.no_grad():
             if init is not None:
@@ -629,6 +624,20 @@ class Forecaster:
                 sampling["known_mask"] = (steps < self.obs_len)[None, None].expand(len(y), 1, -1)
         gen = self.model.generate(cond, num_samples, grad=grad, **sampling)  # (B, S, C, L)
         return self.to_world(gen, observed)[..., self.obs_len :]
+
+    def source_draws(self, prefixes: int, num_samples: int, temperature: float = 1.0) -> Tensor:
+        """The flow's source draws ``Z_0`` ``(prefixes * num_samples, rows, L)``, samples of one prefix
+        consecutive, with std ``temperature * sigma``: the first ``num_samples`` of the fixed draws
+        the sampler was tuned on (:attr:`noise_bank`) for every prefix, fresh draws without them."""
+        scale, bank = temperature * self.config.sigma, self.noise_bank
+        if bank is None:
+            return scale * torch.randn(prefixes * num_samples, self.source_rows, self.config.length)
+        if num_samples > len(bank):
+            raise ValueError(
+                f"this sampler was tuned on {len(bank)} fixed source draws (tune_best_of(fixed_noise=True)): "
+                f"ask for at most {len(bank)} samples, not {num_samples}"
+            )
+        return scale * bank[:num_samples].repeat(prefixes, 1, 1)
 
     def flow_point(self, observed: Tensor, futures: Tensor) -> Tensor:
         """Futures ``(B, S, C, T_pred)`` of the prefixes ``observed`` ``(B, C, T_obs)`` as points of the
@@ -665,6 +674,7 @@ class Forecaster:
         fixed_noise: bool = False,
         sequence_gradient: str | None = None,
         targets: Callable[[Tensor], Tensor] | None = None,
+        pull: str = "gradient",
     ) -> list[dict[str, float]]:
         """After :meth:`fit`: train the sampler on its own best of ``k`` draws (physical windows
         ``(N, C, T_obs + T_pred)``).
@@ -712,16 +722,34 @@ class Forecaster:
         slots' on ETH, HOTEL and ZARA1, still further than untuned. With B2's ``nearest futures``
         as ``targets`` beside each window's own future (``--tune-nearest``) both samplers end further
         than tuned on their own futures (dense's ZARA1 0.250/0.487 against 0.223/0.416).
+
+        ``pull`` says how the nearest draw is pulled to the truth. ``"gradient"`` (above) backpropagates
+        the miss through the sampler's steps. ``"coupling"`` passes no gradient through the samples:
+        each step picks, without gradients, the source draw whose sample lands nearest the window's
+        future (least ADE + FDE), and trains the flow's own objective (:meth:`fit`'s, the residual
+        correction's included) on that window with that draw as its ``Z_0``, so the flow learns a path
+        from the winning draw to the truth: IMLE's pull written as flow matching with a learned
+        coupling, as rectified flow's reflow trains on couplings it drew. No straight-through
+        estimate is needed, so a placement flow's tiling chain and a sequence flow's discrete slots
+        tune alike, and a step costs ``k`` draws' forward passes and one training step.
         """
         c = self.config
+        if pull not in TUNE_PULLS:
+            raise ValueError(f"unknown pull {pull!r}: use one of {TUNE_PULLS}")
+        coupling = pull == "coupling"
+        if coupling and (targets is not None or sequence_gradient is not None):
+            raise ValueError(
+                "pull='coupling' trains each window's nearest draw on its own future with no gradient "
+                "through the samples: targets and sequence_gradient do not apply, leave them unset"
+            )
         if (
-            self.method == "sfm" and c.placement == "tiling" and c.flow_space != "sequence"
+            self.method == "sfm" and c.placement == "tiling" and c.flow_space != "sequence" and not coupling
         ):  # refused before anything changes
             raise ValueError(
                 "tune_best_of pulls the sampled events by their straight-through gradients, and a "
                 "placement flow's tiling chain (a discrete search for the chain nearest its endpoint) "
-                "passes none: tune a model with placement='encoder' or flow_space='sequence', or "
-                "forecast with this one untuned"
+                "passes none: tune it with pull='coupling', or a model with placement='encoder' or "
+                "flow_space='sequence'"
             )
         if self.scale is None:
             raise ValueError("tune_best_of tunes a fitted sampler: call fit() first")
@@ -762,7 +790,10 @@ class Forecaster:
         torch.manual_seed(seed)
         gen = torch.Generator().manual_seed(seed + 1)
         turns = torch.Generator().manual_seed(seed + 2)
-        fixed = list(self.model.dictionary.parameters()) if self.method == "sfm" else []
+        # the dictionary side stays as fitted: the placement a window's future is said by is fixed
+        fixed = [] if self.method != "sfm" else list(self.model.dictionary.parameters())
+        if self.method == "sfm" and self.model.placement is not None:
+            fixed += list(self.model.placement.parameters())
         for p in fixed:
             p.requires_grad_(False)
 
@@ -783,13 +814,23 @@ class Forecaster:
                     rel = (around - anchor[:, None]).flatten(0, 1)
                     turned = rotate_plane(rel, turn.repeat_interleave(around.shape[1]))
                     around = turned.view(around.shape) + anchor[:, None]
-            futures = self.draw(w[..., : self.obs_len], k, neighbours=around, grad=True)
+            observed = w[..., : self.obs_len]
+            sources = {"noise": self.source_draws(batch_size, k).to(w)} if coupling else {}
+            futures = self.draw(observed, k, neighbours=around, grad=not coupling, **sources)
             # (B, K, J, T_pred): every draw's distance to every target at every step
             dist = (futures[:, :, None] - truth[:, None]).pow(2).sum(3).clamp(min=1e-12).sqrt()
             if per_pace:
-                dist = dist / self.canonical(w[..., : self.obs_len])[1][:, None, None, None]
+                dist = dist / self.canonical(observed)[1][:, None, None, None]
             min_ade, min_fde = dist.mean(-1).amin(1).mean(-1), dist[..., -1].amin(1).mean(-1)
-            return min_ade + min_fde, {"min_ade": min_ade, "min_fde": min_fde}
+            if not coupling:
+                return min_ade + min_fde, {"min_ade": min_ade, "min_fde": min_fde}
+            nearest = (dist.mean(-1) + dist[..., -1])[..., 0].argmin(1)  # (B,): each window's winning draw
+            z0 = sources["noise"].view(batch_size, k, *sources["noise"].shape[1:])[
+                torch.arange(batch_size), nearest
+            ]
+            y, valid, cond = self.encode(w, around)
+            loss, parts = self.model.loss(y, valid, cond, noise=z0)
+            return loss, {**parts, "min_ade": min_ade, "min_fde": min_fde}
 
         try:
             history = fit(

@@ -304,6 +304,16 @@ def check_flow_draws(draws: int) -> None:
         raise ValueError(f"flow_draws must be an integer >= 1 (noise draws per trajectory), got {draws!r}")
 
 
+def check_source_noise(noise: Tensor | None, shape: torch.Size) -> None:
+    """Raise ``ValueError`` unless ``noise`` (a loss's fixed source draws) is None or has ``shape``."""
+    if noise is not None and noise.shape != shape:
+        raise ValueError(
+            f"noise must be one source draw per trajectory, (B, rows, L) = {tuple(shape)}, got {tuple(noise.shape)}"
+        )
+    if noise is not None:
+        check_finite("noise", noise)
+
+
 def check_finite(name: str, value: Tensor) -> None:
     """Raise ``ValueError`` when ``value`` holds NaN or inf, naming it and where."""
     if not torch.isfinite(value).all():
@@ -803,6 +813,7 @@ class SFMModel(nn.Module):
         valid: Tensor | None = None,
         cond: Tensor | None = None,
         index: Tensor | None = None,
+        noise: Tensor | None = None,
     ) -> tuple[Tensor, dict[str, Tensor]]:
         """The joint objective per trajectory ``(B,)`` and its parts (each ``(B,)``, for logging).
 
@@ -811,6 +822,9 @@ class SFMModel(nn.Module):
             valid: ``(B, L)`` booleans (default: all valid).
             cond: ``(B, cond_dim)`` context features, or None.
             index: ``(B,)`` trajectory ids, for ``placement="table"``.
+            noise: ``(B, flow_rows, L)`` the flow's source draw ``Z_0`` of each trajectory (every one of
+                its ``flow_draws``), already scaled, in place of a fresh ``sigma``-scaled draw: the coupling of
+                best-of-K tuning (:meth:`lerobot_sfm.forecast.Forecaster.tune_best_of`).
         """
         c = self.config
         self.check_inputs(x, valid, cond)
@@ -827,10 +841,11 @@ class SFMModel(nn.Module):
             flow_target = sequence_points(ids, c.num_atoms)
         # the flow's terms over flow_draws noise draws per trajectory, then averaged per trajectory
         draws = c.flow_draws
-        target, x_draws, valid_draws, onsets_draws, h_draws, ids = repeat_draws(
-            draws, flow_target, x, valid, onsets, h, ids
+        check_source_noise(noise, flow_target.shape)
+        target, x_draws, valid_draws, onsets_draws, h_draws, ids, noise = repeat_draws(
+            draws, flow_target, x, valid, onsets, h, ids, noise
         )
-        z0 = c.sigma * torch.randn_like(target)
+        z0 = c.sigma * torch.randn_like(target) if noise is None else noise.to(target)
         t = shift_time(torch.rand(b * draws, device=x.device), c.time_shift)
         z_t, v_target = interpolate(z0, target, t)
         drop = torch.rand(b * draws, device=x.device) < c.p_uncond if h is not None else None

@@ -45,7 +45,7 @@ from bench_args import package_versions
 from torch import Tensor
 from tqdm.auto import tqdm
 
-from lerobot_sfm.forecast import KEEP, PACE_FLOOR, Forecaster, NearestFutures, constant_velocity
+from lerobot_sfm.forecast import KEEP, PACE_FLOOR, TUNE_PULLS, Forecaster, NearestFutures, constant_velocity
 from lerobot_sfm.frames import pace
 from lerobot_sfm.metrics import distinct_samples, endpoint_spread, fde_ade_ratio, min_ade, min_fde
 from lerobot_sfm.placement import SEQUENCE_GRADIENTS
@@ -121,6 +121,14 @@ def add_common_args(p: argparse.ArgumentParser, default_steps: int = 3000) -> No
         action="store_true",
         help="--tune-steps starts every window's --samples draws from the same fixed source draws, in "
         "tuning and at evaluation (Forecaster.tune_best_of(fixed_noise=True))",
+    )
+    p.add_argument(
+        "--tune-pull",
+        choices=TUNE_PULLS,
+        default="gradient",
+        help="how --tune-steps pulls each window's nearest draw to its future: 'gradient' through the "
+        "sampler's steps, 'coupling' by flow matching from the winning source draw to the truth, no "
+        "gradient through the samples, so a tiling placement flow tunes too (Forecaster.tune_best_of(pull=...))",
     )
     p.add_argument("--frame", default="displacement", choices=("displacement", "position"))
     p.add_argument("--dim", type=int, default=None, help="flow transformer width (sfm and dense)")
@@ -308,6 +316,8 @@ def settings(args: argparse.Namespace) -> dict:
             cfg["tune"]["fixed_noise"] = True
         if args.tune_sequence_gradient:  # as above
             cfg["tune"]["sequence_gradient"] = args.tune_sequence_gradient
+        if args.tune_pull != "gradient":  # as above
+            cfg["tune"]["pull"] = args.tune_pull
         if args.tune_nearest:  # as above; the teacher's grid is part of what the tuned model depends on
             cfg["tune"]["nearest"] = {
                 "neighbours": args.nearest_neighbours,
@@ -825,14 +835,15 @@ def fitted_forecaster(
         fixed_noise=tune.get("fixed_noise", False),
         sequence_gradient=tune.get("sequence_gradient"),
         targets=targets,
+        pull=tune.get("pull", "gradient"),
     )
     window = min(100, len(history))
     fitted = {
         **fitted,
         "tune_s": time.perf_counter() - start,
         # the min-of-K loss (metres) over the first and the last steps: what the tuning gained in training
-        "tune_first_loss_mean": sum(r["loss"] for r in history[:window]) / window,
-        "tune_last_loss_mean": sum(r["loss"] for r in history[-window:]) / window,
+        "tune_first_loss_mean": sum(r["min_ade"] + r["min_fde"] for r in history[:window]) / window,
+        "tune_last_loss_mean": sum(r["min_ade"] + r["min_fde"] for r in history[-window:]) / window,
         **teacher,
     }
     if tuned_model is not None:

@@ -635,6 +635,14 @@ def test_bench_tunes_the_saved_fit_on_its_best_of_k_without_fitting_again(shared
     assert printed[0].count("tuning the sampler") == 2
     loaded, extra = Forecaster.load(out / "models" / "eth__dense.tuned.pt")
     assert extra["training"]["cfg"]["tune"]["fixed_noise"] and loaded.noise_bank.shape == (20, 2, 20)
+    # so is the pull: the coupling tunes the saved fit again, and is recorded
+    shutil.rmtree(out / "rows")
+    printed = []
+    run_script("bench_eth_ucy.py", out, *args, "--tune-steps", "5", "--tune-pull", "coupling", stdout=printed)
+    assert printed[0].count("tuning the sampler") == 2
+    for method in ("sfm", "dense"):
+        _, extra = Forecaster.load(out / "models" / f"eth__{method}.tuned.pt")
+        assert extra["training"]["cfg"]["tune"]["pull"] == "coupling"
     # so is the nearest futures teacher: tuned again, the teacher's setting (picked on val) recorded
     shutil.rmtree(out / "rows")
     printed = []

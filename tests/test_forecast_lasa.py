@@ -374,6 +374,59 @@ def test_best_of_k_tuning_lowers_the_held_out_best_of_k_error(lasa_windows, tmp_
 
 
 @pytest.mark.parametrize("flow_space", ["placement", "sequence"])
+def test_coupling_tunes_sfms_tiling_flows_with_no_gradient_through_the_samples(lasa_windows, flow_space):
+    """``tune_best_of(pull="coupling")`` trains the flow from each window's winning source draw to its
+    own future: it tunes a tiling placement flow (whose chain, a search, passes no gradient) and a
+    sequence flow alike, lowers the held-out best of 4 and leaves the dictionary as fitted."""
+    train, test = lasa_windows
+    torch.manual_seed(0)
+    f = Forecaster(
+        2, 8, 12, dim=32, depth=1, num_atoms=16, max_atom_len=8, placement="tiling", flow_space=flow_space
+    )
+    f.fit(train, steps=150, batch_size=32, progress=False)
+    atoms = {k: v.clone() for k, v in f.model.dictionary.state_dict().items()}
+
+    def held_out() -> float:
+        torch.manual_seed(1)
+        return float(min_ade(f.predict(test[..., :8], 4), test[..., 8:]).mean())
+
+    f.config.sample_steps = 2
+    before = held_out()
+    history = f.tune_best_of(
+        train, steps=100, k=4, batch_size=32, lr=1e-3, sample_steps=2, progress=False, pull="coupling"
+    )
+    after = held_out()
+    assert set(history[0]) >= {"loss", "flow", "min_ade", "min_fde"}  # the fit's terms, and the best of 4
+    assert after < 0.85 * before, (before, after)
+    for k, v in f.model.dictionary.state_dict().items():
+        assert torch.equal(v, atoms[k]), k
+    with pytest.raises(ValueError, match="unknown pull 'nearest'"):
+        f.tune_best_of(train, steps=1, pull="nearest")
+    with pytest.raises(ValueError, match="targets and sequence_gradient do not apply"):
+        f.tune_best_of(train, steps=1, pull="coupling", targets=lambda w: w[:, None, :, 8:])
+
+
+@pytest.mark.parametrize("method", ["sfm", "dense"])
+def test_a_loss_with_given_source_draws_trains_from_them(lasa_windows, method):
+    """``model.loss(noise=Z_0)`` uses the draws given (the same draws give the same loss under the same
+    seed, other draws another), and a draw of the wrong shape is refused."""
+    train, _ = lasa_windows
+    f = tiny_fitted(train, method)
+    y, valid, cond = f.encode(train[:4])
+    shape = (4, f.source_rows, 20)
+
+    def loss(noise: Tensor) -> Tensor:
+        torch.manual_seed(0)
+        return f.model.loss(y, valid, cond, noise=noise)[0]
+
+    z0, other = torch.randn(shape), torch.randn(shape)
+    torch.testing.assert_close(loss(z0), loss(z0.clone()))
+    assert not torch.allclose(loss(z0), loss(other))
+    with pytest.raises(ValueError, match="noise must be one source draw per trajectory"):
+        loss(z0[:, :, :5])
+
+
+@pytest.mark.parametrize("flow_space", ["placement", "sequence"])
 def test_sfm_started_near_the_end_from_guessed_futures_gives_their_composition(lasa_windows, flow_space):
     """``predict(init=futures, init_time)`` enters each guess as the chain of atoms that says its whole
     window: from near the end of the path a barely trained flow keeps that chain, so the forecasts
@@ -473,7 +526,7 @@ def test_best_of_k_tuning_keeps_sfms_dictionary_and_checks_its_input(lasa_window
     with pytest.raises(ValueError, match="leave it unset"):  # a placement flow has no slots
         tiny_fitted(train, "sfm").tune_best_of(train, steps=1, sequence_gradient="chain")
     tiling = Forecaster(2, 8, 12, placement="tiling", dim=16, depth=1)  # its chain is a search: no gradient
-    with pytest.raises(ValueError, match="passes none"):
+    with pytest.raises(ValueError, match="passes none: tune it with pull='coupling'"):
         tiling.tune_best_of(train, steps=1)
 
 
