@@ -731,7 +731,11 @@ class Forecaster:
         from the winning draw to the truth: IMLE's pull written as flow matching with a learned
         coupling, as rectified flow's reflow trains on couplings it drew. No straight-through
         estimate is needed, so a placement flow's tiling chain and a sequence flow's discrete slots
-        tune alike, and a step costs ``k`` draws' forward passes and one training step.
+        tune alike, and a step costs ``k`` draws' forward passes and one training step. Measured on
+        B2 in the walker's frame (600 steps at lr 2e-4 from fixed draws): it takes the tiling
+        placement flow's ZARA1 from 0.365/0.592 to 0.339/0.563, leaves the sequence flow level over
+        four scenes (0.293/0.498 against 0.296/0.480) and takes dense's ZARA1 only to 0.252/0.474,
+        where the gradient takes the same fit to 0.210/0.395.
         """
         c = self.config
         if pull not in TUNE_PULLS:
