@@ -343,6 +343,22 @@ def test_a_forecaster_with_neighbours_learns_what_only_they_tell():
     assert errors[1] < 0.5 * errors[0], errors  # with no neighbours the direction is a guess
 
 
+def tuned_on_best_of_4(f: Forecaster, train: Tensor, test: Tensor, steps: int, **options) -> tuple:
+    """``(before, after, history)``: the held-out minADE of 4 draws (2 Euler steps, a fixed seed) before
+    and after ``tune_best_of`` with ``options``."""
+
+    def held_out() -> float:
+        torch.manual_seed(1)
+        return float(min_ade(f.predict(test[..., :8], 4), test[..., 8:]).mean())
+
+    f.config.sample_steps = 2
+    before = held_out()
+    history = f.tune_best_of(
+        train, steps=steps, k=4, batch_size=32, lr=1e-3, sample_steps=2, progress=False, **options
+    )
+    return before, held_out(), history
+
+
 @pytest.mark.parametrize("fixed_noise", [False, True])
 def test_best_of_k_tuning_lowers_the_held_out_best_of_k_error(lasa_windows, tmp_path, fixed_noise):
     """The sampler trained on its own best of 4 draws (``tune_best_of``) forecasts held-out LASA demos
@@ -352,17 +368,7 @@ def test_best_of_k_tuning_lowers_the_held_out_best_of_k_error(lasa_windows, tmp_
     torch.manual_seed(0)
     f = Forecaster(2, 8, 12, method="dense", dim=32, depth=1, sample_steps=10)
     f.fit(train, steps=150, batch_size=32, progress=False)
-
-    def held_out() -> float:
-        torch.manual_seed(1)
-        return float(min_ade(f.predict(test[..., :8], 4), test[..., 8:]).mean())
-
-    f.config.sample_steps = 2
-    before = held_out()
-    history = f.tune_best_of(
-        train, steps=150, k=4, batch_size=32, lr=1e-3, sample_steps=2, progress=False, fixed_noise=fixed_noise
-    )
-    after = held_out()
+    before, after, history = tuned_on_best_of_4(f, train, test, 150, fixed_noise=fixed_noise)
     assert set(history[0]) >= {"loss", "min_ade", "min_fde"}
     assert after < 0.8 * before, (before, after)
     f.save(tmp_path / "tuned.pt")
@@ -385,17 +391,7 @@ def test_coupling_tunes_sfms_tiling_flows_with_no_gradient_through_the_samples(l
     )
     f.fit(train, steps=150, batch_size=32, progress=False)
     atoms = {k: v.clone() for k, v in f.model.dictionary.state_dict().items()}
-
-    def held_out() -> float:
-        torch.manual_seed(1)
-        return float(min_ade(f.predict(test[..., :8], 4), test[..., 8:]).mean())
-
-    f.config.sample_steps = 2
-    before = held_out()
-    history = f.tune_best_of(
-        train, steps=100, k=4, batch_size=32, lr=1e-3, sample_steps=2, progress=False, pull="coupling"
-    )
-    after = held_out()
+    before, after, history = tuned_on_best_of_4(f, train, test, 100, pull="coupling")
     assert set(history[0]) >= {"loss", "flow", "min_ade", "min_fde"}  # the fit's terms, and the best of 4
     assert after < 0.85 * before, (before, after)
     for k, v in f.model.dictionary.state_dict().items():
