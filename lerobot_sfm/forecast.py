@@ -794,10 +794,9 @@ class Forecaster:
         torch.manual_seed(seed)
         gen = torch.Generator().manual_seed(seed + 1)
         turns = torch.Generator().manual_seed(seed + 2)
-        # the dictionary side stays as fitted: the placement a window's future is said by is fixed
-        fixed = [] if self.method != "sfm" else list(self.model.dictionary.parameters())
-        if self.method == "sfm" and self.model.placement is not None:
-            fixed += list(self.model.placement.parameters())
+        # sfm's dictionary side stays as fitted: the atoms, and the placement that says each window
+        sides = (self.model.dictionary, self.model.placement) if self.method == "sfm" else ()
+        fixed = [p for side in sides if side is not None for p in side.parameters()]
         for p in fixed:
             p.requires_grad_(False)
 

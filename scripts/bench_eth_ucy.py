@@ -841,7 +841,8 @@ def fitted_forecaster(
     fitted = {
         **fitted,
         "tune_s": time.perf_counter() - start,
-        # the min-of-K loss (metres) over the first and the last steps: what the tuning gained in training
+        # the best-of-K miss (min ADE + min FDE, metres; the gradient pull's loss) over the first and the
+        # last steps: what the tuning gained in training
         "tune_first_loss_mean": sum(r["min_ade"] + r["min_fde"] for r in history[:window]) / window,
         "tune_last_loss_mean": sum(r["min_ade"] + r["min_fde"] for r in history[-window:]) / window,
         **teacher,
