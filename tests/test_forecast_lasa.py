@@ -1,5 +1,6 @@
 """Fitting real LASA handwriting: the loss falls and held-out forecasts beat constant velocity."""
 
+import copy
 import math
 
 import pytest
@@ -488,10 +489,18 @@ def test_best_of_k_tuning_keeps_sfms_dictionary_and_checks_its_input(lasa_window
     train, test = lasa_windows
     # a placement flow learns through its thresholded events, a sequence flow through its slots' softmax
     # (its slots read one by one, or as the chain's expected onsets)
+    # (the coupling pull trains the fit's own objective, whose placement term would move the encoder)
     sequence = {"placement": "tiling", "flow_space": "sequence"}
-    for space, gradient in (({}, None), (sequence, None), (sequence, "chain")):
+    runs = (  # the last, a sequence flow, is the one the checks below refuse options to
+        ({}, None, "coupling"),
+        ({}, None, "gradient"),
+        (sequence, None, "gradient"),
+        (sequence, "chain", "gradient"),
+    )
+    for space, gradient, pull in runs:
         f = tiny_fitted(train, "sfm", residual=True, **space)
         atoms = {k: v.clone() for k, v in f.model.dictionary.state_dict().items()}
+        encoder = None if f.model.placement is None else copy.deepcopy(f.model.placement.state_dict())
         flow = f.model.velocity.head.weight.clone()
         f.tune_best_of(
             train,
@@ -503,10 +512,13 @@ def test_best_of_k_tuning_keeps_sfms_dictionary_and_checks_its_input(lasa_window
             rotate=True,
             progress=False,
             sequence_gradient=gradient,
+            pull=pull,
         )
         assert f.config.sequence_gradient == (gradient or "slots")  # kept, as sample_steps is
         for k, v in f.model.dictionary.state_dict().items():
             assert torch.equal(v, atoms[k]), k  # every forecast is still a composition of the fitted atoms
+        for k, v in (encoder or {}).items():
+            assert torch.equal(f.model.placement.state_dict()[k], v), k  # and says the futures as fitted
         assert all(p.requires_grad for p in f.model.dictionary.parameters())  # given back for fit()
         assert not torch.equal(f.model.velocity.head.weight, flow), (
             space
