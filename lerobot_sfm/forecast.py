@@ -42,33 +42,51 @@ def constant_velocity(observed: Tensor, pred_len: int) -> Tensor:
     return observed[..., -1:] + velocity * steps
 
 
-def kmeans(x: Tensor, k: int, iters: int = 10) -> tuple[Tensor, Tensor]:
+def kmeans(x: Tensor, k: int, iters: int = 10, init: str = "farthest") -> tuple[Tensor, Tensor]:
     """k-means of each row's ``S`` points ``(B, S, D)`` (squared distance): the centres ``(B, k, D)`` and
     the seed points' indices ``(B, k)``.
 
-    Seeded by farthest-point sampling from the point nearest the row's mean, so it is deterministic
-    and every seed is one of the points; a cluster that loses every member keeps its centre.
+    ``init="farthest"``: seeded by farthest-point sampling from the point nearest the row's mean, so
+    it is deterministic, every seed is one of the points and the outliers are among them.
+    ``init="first"``: the row's first ``k`` points, for i.i.d. draws a random start that is still a
+    function of the draws. At most ``iters`` Lloyd steps, fewer where every row's centres stop
+    moving (a fixed point stays one, so stopping there changes nothing); a cluster that loses every
+    member keeps its centre.
     """
+    if init not in ("farthest", "first"):
+        raise ValueError(f"unknown init {init!r}: use 'farthest' or 'first'")
     b = x.shape[0]
     rows = torch.arange(b, device=x.device)
 
     def sq_dist(centres: Tensor) -> Tensor:  # (B, S, k'), without the (B, S, k', D) differences in memory
         return torch.cdist(x, centres, compute_mode="donot_use_mm_for_euclid_dist").pow(2)
 
-    first = sq_dist(x.mean(1, keepdim=True))[..., 0].argmin(1)
-    seeds, nearest = [first], sq_dist(x[rows, first][:, None])[..., 0]
-    for _ in range(k - 1):
-        far = nearest.argmax(1)
-        seeds.append(far)
-        nearest = torch.minimum(nearest, sq_dist(x[rows, far][:, None])[..., 0])
-    seeds = torch.stack(seeds, 1)  # (B, k)
+    if init == "first":
+        seeds = torch.arange(k, device=x.device).expand(b, k)
+    else:
+        first = sq_dist(x.mean(1, keepdim=True))[..., 0].argmin(1)
+        chosen, nearest = [first], sq_dist(x[rows, first][:, None])[..., 0]
+        for _ in range(k - 1):
+            far = nearest.argmax(1)
+            chosen.append(far)
+            nearest = torch.minimum(nearest, sq_dist(x[rows, far][:, None])[..., 0])
+        seeds = torch.stack(chosen, 1)  # (B, k)
     centres = x[rows[:, None], seeds]
     for _ in range(iters):
         member = torch.nn.functional.one_hot(sq_dist(centres).argmin(-1), k).to(x.dtype)  # (B, S, k)
         count = member.sum(1)
         mean = member.transpose(1, 2) @ x / count.clamp(min=1)[..., None]
-        centres = torch.where(count[..., None] > 0, mean, centres)
+        moved = torch.where(count[..., None] > 0, mean, centres)
+        if torch.equal(moved, centres):
+            break
+        centres = moved
     return centres, seeds
+
+
+def check_kept(k: int, samples: int) -> None:
+    """Raise ``ValueError`` unless ``k`` forecasts can be kept from ``samples`` draws."""
+    if not 1 <= k <= samples:
+        raise ValueError(f"k must be in 1..{samples} (the samples drawn per row), got {k}")
 
 
 def representative_samples(paths: Tensor, k: int, iters: int = 10) -> Tensor:
@@ -80,8 +98,7 @@ def representative_samples(paths: Tensor, k: int, iters: int = 10) -> Tensor:
     guesses over the distribution instead of spending several on one mode.
     """
     b, s = paths.shape[:2]
-    if not 1 <= k <= s:
-        raise ValueError(f"k must be in 1..{s} (the samples drawn per row), got {k}")
+    check_kept(k, s)
     if k == s:
         return paths
     x = paths.flatten(2)
@@ -95,6 +112,25 @@ def representative_samples(paths: Tensor, k: int, iters: int = 10) -> Tensor:
     return paths[rows[:, None], pick]
 
 
+def cluster_means(paths: Tensor, k: int, iters: int = 50) -> Tensor:
+    """``k`` forecasts that quantise each row's samples: ``(B, S, C, T)`` to the centres ``(B, k, C, T)``
+    of :func:`kmeans` over the flattened paths, started from the first ``k`` draws.
+
+    Best-of-``k`` scores a set by its member nearest the truth, so what serves a forecast
+    distribution best is a ``k``-point quantiser of it (for squared error, k-means' centres), not
+    ``k`` independent draws, which spend several guesses on one mode and leave the others thin. The
+    start is the first ``k`` draws (a random start for i.i.d. draws): the farthest-point seeds of
+    :func:`representative_samples` keep outliers as clusters of their own. A centre is the mean of
+    its cluster's draws, so for sfm it is not itself a composition of atoms
+    (:func:`representative_samples` keeps one draw a cluster). No ground truth is read.
+    """
+    check_kept(k, paths.shape[1])
+    if k == paths.shape[1]:
+        return paths
+    centres, _ = kmeans(paths.flatten(2), k, iters, init="first")
+    return centres.view(paths.shape[0], k, *paths.shape[2:])
+
+
 def first_distinct(paths: Tensor, k: int) -> Tensor:
     """``k`` of each row's samples ``(B, S, C, T)``: those that repeat no earlier sample, in draw order,
     then (where fewer than ``k`` are distinct) the repeats, in draw order.
@@ -103,13 +139,12 @@ def first_distinct(paths: Tensor, k: int) -> Tensor:
     generator's own distribution: a discrete generator (sfm's compositions) can draw one forecast
     several times, and best-of-``k`` gains nothing from a guess it already has.
     """
-    if not 1 <= k <= paths.shape[1]:
-        raise ValueError(f"k must be in 1..{paths.shape[1]} (the samples drawn per row), got {k}")
+    check_kept(k, paths.shape[1])
     order = repeated_samples(paths).to(torch.uint8).argsort(dim=1, stable=True)[:, :k]
     return paths[torch.arange(len(paths), device=paths.device)[:, None], order]
 
 
-KEEP = {"representatives": representative_samples, "distinct": first_distinct}
+KEEP = {"representatives": representative_samples, "means": cluster_means, "distinct": first_distinct}
 
 
 class NearestFutures:
@@ -559,9 +594,10 @@ class Forecaster:
         events of the future around them (the prefix anchors the placement). For
         ``method="dense"`` it fixes the observed coordinates themselves. ``pool`` draws that many
         samples per prefix and keeps ``num_samples`` of them: ``keep="representatives"`` k-means
-        medoids (:func:`representative_samples`), ``"distinct"`` the first distinct draws
-        (:func:`first_distinct`). ``neighbours`` ``(B, K, C, T_obs)``: the agents around each
-        prefix, for a forecaster made with ``neighbours > 0``. ``init`` ``(B, num_samples, C, T_pred)``
+        medoids (:func:`representative_samples`), ``"means"`` the k-means centres of the draws
+        (:func:`cluster_means`), ``"distinct"`` the first distinct draws (:func:`first_distinct`).
+        ``neighbours`` ``(B, K, C, T_obs)``: the agents around each prefix, for a forecaster made
+        with ``neighbours > 0``. ``init`` ``(B, num_samples, C, T_pred)``
         with ``init_time`` in ``(0, 1)``: a guessed future per sample (for instance
         :class:`NearestFutures`' forecasts) that each sample's path starts from, at that time of the
         flow's path (SDEdit's rule); the flow refines it for this prefix, and a higher ``init_time``

@@ -19,8 +19,9 @@ dense share the network sizes, frame, steps and seed. Writes ``results.json`` an
 under ``--out`` and prints the table, and keeps every fitted model in ``<out>/models`` (re-scored,
 not retrained, by a ``--reuse`` run that changes only the sampling: ``--guidance``, ``--temperature``,
 ``--samples``, ``--pool``). ``--pool N`` draws N samples per window and scores ``--samples``
-representatives of them (k-means medoids; ``--keep distinct``: the first distinct draws, sampling
-without replacement; no ground truth is read). ``--tune-steps N`` then trains each fitted sampler
+representatives of them (k-means medoids; ``--keep means``: the k-means centres, a quantiser of the
+draws; ``--keep distinct``: the first distinct draws, sampling without replacement; no ground truth
+is read). ``--tune-steps N`` then trains each fitted sampler
 N steps on its own best of ``--samples`` draws of the training windows (``Forecaster.tune_best_of``,
 the variety loss / IMLE objective; a fitted model saved by a run without it is tuned, not fitted
 again; ``--tune-nearest``: towards the nearest futures of each prefix too). ``--from-nearest T``
@@ -214,15 +215,16 @@ def add_common_args(p: argparse.ArgumentParser, default_steps: int = 3000) -> No
         "--pool",
         type=int,
         default=None,
-        help="draw this many samples per window and score --samples representatives of them (k-means "
-        "medoids, no ground truth read: lerobot_sfm.forecast.representative_samples); default: none",
+        help="draw this many samples per window and score --samples of them, chosen by --keep (no ground "
+        "truth read); default: none",
     )
     p.add_argument(
         "--keep",
         default="representatives",
         choices=sorted(KEEP),
-        help="which --samples of the --pool to score: k-means medoids, or the first distinct draws "
-        "(sampling without replacement: lerobot_sfm.forecast.first_distinct)",
+        help="which --samples of the --pool to score: k-means medoids (representatives), k-means centres "
+        "(means: lerobot_sfm.forecast.cluster_means), or the first distinct draws (distinct: sampling "
+        "without replacement)",
     )
     p.add_argument(
         "--nearest-neighbours",

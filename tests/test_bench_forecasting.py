@@ -22,7 +22,9 @@ from lerobot_sfm.forecast import (
     PACE_FLOOR,
     Forecaster,
     NearestFutures,
+    cluster_means,
     first_distinct,
+    kmeans,
     representative_samples,
 )
 from lerobot_sfm.frames import rotate_plane
@@ -398,6 +400,45 @@ def test_representative_samples_cover_every_cluster_with_a_sample_of_it():
         representative_samples(paths, 15)
 
 
+def test_cluster_means_quantise_the_draws_better_than_draws_do():
+    """The centres are k-means' fixed point (each the mean of the draws nearest it), and as a
+    forecast set they sit nearer fresh draws of the same distribution than k draws of it do
+    (best-of-k's expected squared miss), which is what they are kept for."""
+    gen = torch.Generator().manual_seed(0)
+    draws = torch.randn(64, 200, 1, 1, generator=gen)  # (B, S, C, T): 64 rows of 200 draws of N(0, 1)
+    means = cluster_means(draws, 4)
+    assert means.shape == (64, 4, 1, 1)
+    x, centres = draws.flatten(2), means.flatten(2)
+    nearest = torch.cdist(x, centres).argmin(-1)  # (B, S)
+    for row in range(3):
+        for j in range(4):
+            torch.testing.assert_close(centres[row, j], x[row][nearest[row] == j].mean(0))
+
+    fresh = torch.randn(64, 1000, 1, generator=gen)
+
+    def miss(forecasts: torch.Tensor) -> float:  # mean over fresh draws of the least squared miss
+        return torch.cdist(fresh, forecasts.flatten(2)).pow(2).amin(-1).mean().item()
+
+    # 4-point k-means of N(0, 1) misses by about 0.12; four draws of it by about 0.4
+    assert miss(means) < 0.15 < 0.25 < miss(draws[:, :4])
+    assert torch.equal(cluster_means(draws[:, :4], 4), draws[:, :4]), "k = S keeps everything"
+    with pytest.raises(ValueError, match=r"k must be in 1\.\.4"):
+        cluster_means(draws[:, :4], 5)
+
+
+def test_kmeans_starts_from_the_first_points_or_the_farthest():
+    """Two tight clusters, the first two points both in the first: ``init="first"`` starts there
+    and still separates them; the farthest-point start seeds one in each; both end at the
+    clusters' means."""
+    points = torch.tensor([[0.0], [0.1], [0.2], [10.0], [10.2]])[None]  # (B, S, D)
+    for init, seeds in (("first", [0, 1]), ("farthest", [2, 4])):  # the mean 4.1 is nearest 0.2
+        centres, chosen = kmeans(points, 2, iters=20, init=init)
+        assert chosen[0].tolist() == seeds
+        torch.testing.assert_close(centres[0].sort(0).values, torch.tensor([[0.1], [10.1]]))
+    with pytest.raises(ValueError, match="unknown init"):
+        kmeans(points, 2, init="random")
+
+
 def test_nearest_futures_give_back_the_futures_that_followed_the_nearest_prefixes():
     """Three futures (left, straight, right) each seen five times after one straight prefix, and
     thirty windows after a zig-zag one: the straight prefix, anywhere and in any heading, gets the
@@ -457,6 +498,8 @@ def test_forecaster_pool_keeps_representatives_of_its_draws():
     torch.testing.assert_close(kept, representative_samples(drawn, 4))
     torch.manual_seed(1)
     torch.testing.assert_close(f.predict(observed, 4, pool=12, keep="distinct"), first_distinct(drawn, 4))
+    torch.manual_seed(1)
+    torch.testing.assert_close(f.predict(observed, 4, pool=12, keep="means"), cluster_means(drawn, 4))
     with pytest.raises(ValueError, match="unknown keep"):
         f.predict(observed, 4, pool=12, keep="medoids")
     with pytest.raises(ValueError, match="at least num_samples"):
