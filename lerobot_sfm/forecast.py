@@ -158,7 +158,9 @@ class NearestFutures:
     it, so that a walker standing still does not have its jitter blown up to a walk. A prefix's
     ``neighbours`` nearest training prefixes in that frame (Euclidean) give their futures, and
     :func:`kmeans` of those futures gives the K forecasts, turned and scaled back into the prefix's
-    own frame. Nothing is learned and no future of the forecast window is read; the forecasts are
+    own frame; ``init="farthest"`` starts k-means from farthest-point seeds, ``"first"`` from the
+    futures of the K nearest prefixes (the neighbours come nearest first), which leaves no outlying
+    future a cluster of its own. Nothing is learned and no future of the forecast window is read; the forecasts are
     deterministic. What it measures: how far the demonstrated futures of similar prefixes, kept as
     they are, already go under best-of-K (B2, ``docs/benchmarks.md``; the defaults are the setting
     B2's validation windows pick most often, on pedestrians in metres at 2.5 frames a second).
@@ -172,7 +174,10 @@ class NearestFutures:
         pace_floor: float = 0.4,
         iters: int = 20,
         chunk: int = 256,
+        init: str = "farthest",
     ) -> None:
+        if init not in ("farthest", "first"):
+            raise ValueError(f"unknown init {init!r}: use 'farthest' or 'first'")
         if obs_len < 2 or pred_len < 1:
             raise ValueError(f"need obs_len >= 2 and pred_len >= 1, got {obs_len} and {pred_len}")
         if neighbours < 1 or pace_floor <= 0 or iters < 0 or chunk < 1:
@@ -182,6 +187,7 @@ class NearestFutures:
             )
         self.obs_len, self.pred_len = obs_len, pred_len
         self.neighbours, self.pace_floor, self.iters, self.chunk = neighbours, pace_floor, iters, chunk
+        self.init = init
         self.prefixes: Tensor | None = None  # (N, C * obs_len), walker frame
         self.futures: Tensor | None = None  # (N, C * pred_len), walker frame
 
@@ -226,7 +232,7 @@ class NearestFutures:
             near = (
                 torch.cdist(keys[i : i + self.chunk], self.prefixes).topk(neighbours, largest=False).indices
             )
-            out.append(kmeans(self.futures[near], num_samples, self.iters)[0])
+            out.append(kmeans(self.futures[near], num_samples, self.iters, self.init)[0])
         centres = torch.cat(out).view(len(keys) * num_samples, channels, self.pred_len)
         turn, scale = turn.repeat_interleave(num_samples), scale.repeat_interleave(num_samples)
         paths = rotate_plane(centres * scale[:, None, None], turn)

@@ -241,6 +241,13 @@ def add_common_args(p: argparse.ArgumentParser, default_steps: int = 3000) -> No
         help="'nearest futures': the slowest pace (data units a step) a window is divided by, one picked on "
         "val together with --nearest-neighbours (lerobot_sfm.forecast.NearestFutures)",
     )
+    p.add_argument(
+        "--nearest-init",
+        choices=("farthest", "first"),
+        default="farthest",
+        help="'nearest futures' (and --from-nearest's lookup): k-means of the neighbours' futures starts "
+        "from farthest-point seeds, or from the futures of the --samples nearest prefixes",
+    )
     p.add_argument("--val-windows", type=int, default=256, help="validation windows for picking guidance")
     p.add_argument("--eval-batch", type=int, default=256, help="windows per sampling chunk")
     p.add_argument("--seed", type=int, default=0)
@@ -532,12 +539,17 @@ def row_settings(
         made_by["keep"] = args.keep
     if method == "nearest futures":
         made_by["nearest"] = {"neighbours": args.nearest_neighbours, "pace_floor": args.nearest_pace_floor}
+    nearest_init = getattr(args, "nearest_init", "farthest")
+    if method == "nearest futures" and nearest_init != "farthest":  # as above
+        made_by["nearest"]["init"] = nearest_init
     if getattr(args, "from_nearest", None) and method in ("sfm", "dense"):  # B2 only; as above
         made_by["from_nearest"] = {
             "init_time": args.from_nearest,
             "neighbours": args.nearest_neighbours,
             "pace_floor": args.nearest_pace_floor,
         }
+        if nearest_init != "farthest":  # as above
+            made_by["from_nearest"]["init"] = nearest_init
     return method_settings(json.loads(json.dumps(made_by)))
 
 
@@ -694,7 +706,8 @@ def pick_nearest(
     "pace_floor": [...]}``) of the best best-of-K minADE on ``val``, and every setting's score."""
 
     def made(n: int, f: float) -> NearestFutures:
-        return NearestFutures(obs, train.shape[-1] - obs, n, f, chunk=args.eval_batch).fit(train)
+        init = getattr(args, "nearest_init", "farthest")
+        return NearestFutures(obs, train.shape[-1] - obs, n, f, chunk=args.eval_batch, init=init).fit(train)
 
     def name(n: int, f: float) -> str:
         return f"neighbours {n}, pace floor {f}"

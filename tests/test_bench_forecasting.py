@@ -464,6 +464,22 @@ def test_nearest_futures_give_back_the_futures_that_followed_the_nearest_prefixe
     torch.testing.assert_close(faster, 2 * got, atol=1e-4, rtol=0)
 
 
+def test_nearest_futures_start_their_clusters_from_the_nearest_prefixes_futures():
+    """``init="first"`` starts k-means at the futures of the K nearest prefixes: with no Lloyd step a
+    training window's own prefix gets its own future back (a nearest-neighbour lookup), where the
+    farthest-point start does not; with Lloyd steps and K = 1 both end at the neighbours' mean."""
+    windows = curves(12)
+    observed, future = windows[..., :OBS], windows[..., OBS:]
+    first = NearestFutures(OBS, L - OBS, neighbours=4, pace_floor=0.01, iters=0, init="first").fit(windows)
+    torch.testing.assert_close(first.predict(observed, num_samples=1)[:, 0], future, atol=1e-4, rtol=0)
+    farthest = NearestFutures(OBS, L - OBS, neighbours=4, pace_floor=0.01, iters=0).fit(windows)
+    assert (farthest.predict(observed, num_samples=1)[:, 0] - future).abs().amax() > 0.1
+    first.iters = farthest.iters = 5
+    torch.testing.assert_close(first.predict(observed, 1), farthest.predict(observed, 1))
+    with pytest.raises(ValueError, match="unknown init"):
+        NearestFutures(OBS, L - OBS, init="random")
+
+
 def test_nearest_futures_check_their_input():
     nf = NearestFutures(OBS, L - OBS, neighbours=4)
     windows = curves(6)
