@@ -42,6 +42,14 @@ def constant_velocity(observed: Tensor, pred_len: int) -> Tensor:
     return observed[..., -1:] + velocity * steps
 
 
+KMEANS_INITS = ("farthest", "first")
+
+
+def check_kmeans_init(init: str) -> None:
+    if init not in KMEANS_INITS:
+        raise ValueError(f"unknown init {init!r}: use one of {KMEANS_INITS}")
+
+
 def kmeans(x: Tensor, k: int, iters: int = 10, init: str = "farthest") -> tuple[Tensor, Tensor]:
     """k-means of each row's ``S`` points ``(B, S, D)`` (squared distance): the centres ``(B, k, D)`` and
     the seed points' indices ``(B, k)``.
@@ -53,8 +61,7 @@ def kmeans(x: Tensor, k: int, iters: int = 10, init: str = "farthest") -> tuple[
     moving (a fixed point stays one, so stopping there changes nothing); a cluster that loses every
     member keeps its centre.
     """
-    if init not in ("farthest", "first"):
-        raise ValueError(f"unknown init {init!r}: use 'farthest' or 'first'")
+    check_kmeans_init(init)
     b = x.shape[0]
     rows = torch.arange(b, device=x.device)
 
@@ -158,12 +165,13 @@ class NearestFutures:
     it, so that a walker standing still does not have its jitter blown up to a walk. A prefix's
     ``neighbours`` nearest training prefixes in that frame (Euclidean) give their futures, and
     :func:`kmeans` of those futures gives the K forecasts, turned and scaled back into the prefix's
-    own frame; ``init="farthest"`` starts k-means from farthest-point seeds, ``"first"`` from the
-    futures of the K nearest prefixes (the neighbours come nearest first), which leaves no outlying
-    future a cluster of its own. Nothing is learned and no future of the forecast window is read; the forecasts are
-    deterministic. What it measures: how far the demonstrated futures of similar prefixes, kept as
-    they are, already go under best-of-K (B2, ``docs/benchmarks.md``; the defaults are the setting
-    B2's validation windows pick most often, on pedestrians in metres at 2.5 frames a second).
+    own frame. ``init="farthest"`` starts k-means from farthest-point seeds (outlying futures among
+    them), ``"first"`` from the futures of the K nearest prefixes (the neighbours come nearest
+    first), so that the clusters form around the most similar walkers' futures. Nothing is learned
+    and no future of the forecast window is read; the forecasts are deterministic. What it measures:
+    how far the demonstrated futures of similar prefixes, kept as they are, already go under
+    best-of-K (B2, ``docs/benchmarks.md``; the defaults are the setting B2's validation windows pick
+    most often, on pedestrians in metres at 2.5 frames a second).
     """
 
     def __init__(
@@ -176,8 +184,7 @@ class NearestFutures:
         chunk: int = 256,
         init: str = "farthest",
     ) -> None:
-        if init not in ("farthest", "first"):
-            raise ValueError(f"unknown init {init!r}: use 'farthest' or 'first'")
+        check_kmeans_init(init)
         if obs_len < 2 or pred_len < 1:
             raise ValueError(f"need obs_len >= 2 and pred_len >= 1, got {obs_len} and {pred_len}")
         if neighbours < 1 or pace_floor <= 0 or iters < 0 or chunk < 1:

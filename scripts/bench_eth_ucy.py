@@ -46,7 +46,15 @@ from bench_args import package_versions
 from torch import Tensor
 from tqdm.auto import tqdm
 
-from lerobot_sfm.forecast import KEEP, PACE_FLOOR, TUNE_PULLS, Forecaster, NearestFutures, constant_velocity
+from lerobot_sfm.forecast import (
+    KEEP,
+    KMEANS_INITS,
+    PACE_FLOOR,
+    TUNE_PULLS,
+    Forecaster,
+    NearestFutures,
+    constant_velocity,
+)
 from lerobot_sfm.frames import pace
 from lerobot_sfm.metrics import distinct_samples, endpoint_spread, fde_ade_ratio, min_ade, min_fde
 from lerobot_sfm.placement import SEQUENCE_GRADIENTS
@@ -243,7 +251,7 @@ def add_common_args(p: argparse.ArgumentParser, default_steps: int = 3000) -> No
     )
     p.add_argument(
         "--nearest-init",
-        choices=("farthest", "first"),
+        choices=KMEANS_INITS,
         default="farthest",
         help="'nearest futures' (and --from-nearest's lookup): k-means of the neighbours' futures starts "
         "from farthest-point seeds, or from the futures of the --samples nearest prefixes",
