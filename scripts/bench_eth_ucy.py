@@ -336,11 +336,18 @@ def settings(args: argparse.Namespace) -> dict:
         if args.tune_pull != "gradient":  # as above
             cfg["tune"]["pull"] = args.tune_pull
         if args.tune_nearest:  # as above; the teacher's grid is part of what the tuned model depends on
-            cfg["tune"]["nearest"] = {
-                "neighbours": args.nearest_neighbours,
-                "pace_floor": args.nearest_pace_floor,
-            }
+            cfg["tune"]["nearest"] = lookup_settings(args)
     return cfg
+
+
+def lookup_settings(args: argparse.Namespace) -> dict:
+    """The grid of the ``nearest futures`` lookup (its row, ``--from-nearest``'s starts, ``--tune-nearest``'s
+    teacher): ``--nearest-neighbours`` and ``--nearest-pace-floor``, and ``--nearest-init`` only where it
+    is not the default, so that rows and models saved before the option existed stay reusable."""
+    grid = {"neighbours": args.nearest_neighbours, "pace_floor": args.nearest_pace_floor}
+    if args.nearest_init != "farthest":
+        grid["init"] = args.nearest_init
+    return grid
 
 
 # --------------------------------------------------------------------------------------------- data
@@ -546,18 +553,9 @@ def row_settings(
     if args.keep != "representatives":  # as above
         made_by["keep"] = args.keep
     if method == "nearest futures":
-        made_by["nearest"] = {"neighbours": args.nearest_neighbours, "pace_floor": args.nearest_pace_floor}
-    nearest_init = getattr(args, "nearest_init", "farthest")
-    if method == "nearest futures" and nearest_init != "farthest":  # as above
-        made_by["nearest"]["init"] = nearest_init
+        made_by["nearest"] = lookup_settings(args)
     if getattr(args, "from_nearest", None) and method in ("sfm", "dense"):  # B2 only; as above
-        made_by["from_nearest"] = {
-            "init_time": args.from_nearest,
-            "neighbours": args.nearest_neighbours,
-            "pace_floor": args.nearest_pace_floor,
-        }
-        if nearest_init != "farthest":  # as above
-            made_by["from_nearest"]["init"] = nearest_init
+        made_by["from_nearest"] = {"init_time": args.from_nearest, **lookup_settings(args)}
     return method_settings(json.loads(json.dumps(made_by)))
 
 
@@ -631,8 +629,7 @@ def evaluate_method(
         init_times = list(dict.fromkeys(getattr(args, "from_nearest", None) or [0.0]))
         init_from = None
         if init_times != [0.0]:  # the lookup the paths start from, its setting picked on val as its row's
-            lookup = {"neighbours": args.nearest_neighbours, "pace_floor": args.nearest_pace_floor}
-            init_from = pick_nearest(train, val, obs, args, lookup)[0]
+            init_from = pick_nearest(train, val, obs, args, lookup_settings(args))[0]
             row["from_nearest"] = {"neighbours": init_from.neighbours, "pace_floor": init_from.pace_floor}
         grid = [(g, t, i) for i in init_times for t in temperatures for g in dict.fromkeys(args.guidance)]
 
@@ -710,11 +707,12 @@ def evaluate_method(
 def pick_nearest(
     train: Tensor, val: Tensor, obs: int, args: argparse.Namespace, grid: dict
 ) -> tuple[NearestFutures, dict[str, float]]:
-    """:class:`NearestFutures` on ``train`` with the setting of ``grid`` (``{"neighbours": [...],
-    "pace_floor": [...]}``) of the best best-of-K minADE on ``val``, and every setting's score."""
+    """:class:`NearestFutures` on ``train`` with the setting of ``grid`` (:func:`lookup_settings`:
+    ``{"neighbours": [...], "pace_floor": [...]}``, and the k-means start ``"init"`` where it is not the
+    default) of the best best-of-K minADE on ``val``, and every setting's score."""
+    init = grid.get("init", "farthest")
 
     def made(n: int, f: float) -> NearestFutures:
-        init = getattr(args, "nearest_init", "farthest")
         return NearestFutures(obs, train.shape[-1] - obs, n, f, chunk=args.eval_batch, init=init).fit(train)
 
     def name(n: int, f: float) -> str:
@@ -735,8 +733,7 @@ def nearest_futures(
 ) -> dict:
     """The ``nearest futures`` row's settings, picked on ``val`` from ``--nearest-neighbours`` x
     ``--nearest-pace-floor`` by best-of-K minADE, and its per-window scores on ``test`` (``scores``)."""
-    grid = {"neighbours": args.nearest_neighbours, "pace_floor": args.nearest_pace_floor}
-    nearest, score = pick_nearest(train, val, obs, args, grid)
+    nearest, score = pick_nearest(train, val, obs, args, lookup_settings(args))
     start = time.perf_counter()
     scores = best_of(nearest, test, obs, args.samples, args.eval_batch, 0, progress=progress, desc=label)
     return {

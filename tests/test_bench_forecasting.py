@@ -336,6 +336,11 @@ def test_bench_rows_are_reused_across_processes_and_only_with_the_same_settings(
     )
     assert ": reused " not in printed[0]
     assert (result["results"][0]["neighbours"], result["results"][0]["pace_floor"]) == (50, 0.3)
+    for reused in (False, True):  # so is its k-means start: the first-seeded lookup is a row of its own
+        printed = []
+        first = [*nearest, "--nearest-init", "first"]
+        run_script("bench_eth_ucy.py", out, *root, "--scenes", "eth", "--reuse", *first, stdout=printed)
+        assert (": reused " in printed[0]) == reused
     proc = subprocess.run(
         [*cmd[:-2], "--residual", "--methods", "sfm"], capture_output=True, text=True, timeout=120, cwd=REPO
     )
