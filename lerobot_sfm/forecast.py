@@ -50,27 +50,31 @@ def check_kmeans_init(init: str) -> None:
         raise ValueError(f"unknown init {init!r}: use one of {KMEANS_INITS}")
 
 
-def kmeans(x: Tensor, k: int, iters: int = 10, init: str = "farthest") -> tuple[Tensor, Tensor]:
+def kmeans(x: Tensor, k: int, iters: int = 10, init: str | Tensor = "farthest") -> tuple[Tensor, Tensor]:
     """k-means of each row's ``S`` points ``(B, S, D)`` (squared distance): the centres ``(B, k, D)`` and
     the seed points' indices ``(B, k)``.
 
     ``init="farthest"``: seeded by farthest-point sampling from the point nearest the row's mean, so
     it is deterministic, every seed is one of the points and the outliers are among them.
     ``init="first"``: the row's first ``k`` points, for i.i.d. draws a random start that is still a
-    function of the draws. At most ``iters`` Lloyd steps, fewer where every row's centres stop
-    moving (a fixed point stays one, so stopping there changes nothing); a cluster that loses every
-    member keeps its centre.
+    function of the draws. A ``(B, k)`` tensor: the indices of each row's seed points. At most
+    ``iters`` Lloyd steps, fewer where every row's centres stop moving (a fixed point stays one, so
+    stopping there changes nothing); a cluster that loses every member keeps its centre.
     """
-    check_kmeans_init(init)
     b = x.shape[0]
     rows = torch.arange(b, device=x.device)
 
     def sq_dist(centres: Tensor) -> Tensor:  # (B, S, k'), without the (B, S, k', D) differences in memory
         return torch.cdist(x, centres, compute_mode="donot_use_mm_for_euclid_dist").pow(2)
 
-    if init == "first":
+    if isinstance(init, Tensor):
+        if init.shape != (b, k):
+            raise ValueError(f"seed indices must be (B, k) = {(b, k)}, got {tuple(init.shape)}")
+        seeds = init
+    elif init == "first":
         seeds = torch.arange(k, device=x.device).expand(b, k)
     else:
+        check_kmeans_init(init)
         first = sq_dist(x.mean(1, keepdim=True))[..., 0].argmin(1)
         chosen, nearest = [first], sq_dist(x[rows, first][:, None])[..., 0]
         for _ in range(k - 1):
@@ -121,21 +125,29 @@ def representative_samples(paths: Tensor, k: int, iters: int = 10) -> Tensor:
 
 def cluster_means(paths: Tensor, k: int, iters: int = 50) -> Tensor:
     """``k`` forecasts that quantise each row's samples: ``(B, S, C, T)`` to the centres ``(B, k, C, T)``
-    of :func:`kmeans` over the flattened paths, started from the first ``k`` draws.
+    of :func:`kmeans` over the flattened paths, started from the first ``k`` distinct draws.
 
     Best-of-``k`` scores a set by its member nearest the truth, so what serves a forecast
     distribution best is a ``k``-point quantiser of it (for squared error, k-means' centres), not
     ``k`` independent draws, which spend several guesses on one mode and leave the others thin. The
-    start is the first ``k`` draws (a random start for i.i.d. draws): the farthest-point seeds of
-    :func:`representative_samples` keep outliers as clusters of their own. A centre is the mean of
-    its cluster's draws, so for sfm it is not itself a composition of atoms
-    (:func:`representative_samples` keeps one draw a cluster). No ground truth is read.
+    start is the first ``k`` distinct draws (:func:`distinct_first`; for i.i.d. draws a random
+    start): two equal seeds would give two centres that stay equal at every step, one forecast
+    spent twice, and a discrete generator (sfm's compositions) does draw one path several times.
+    The farthest-point seeds of :func:`representative_samples` keep outliers as clusters of their
+    own. A centre is the mean of its cluster's draws, so for sfm it is not itself a composition of
+    atoms (:func:`representative_samples` keeps one draw a cluster). No ground truth is read.
     """
     check_kept(k, paths.shape[1])
     if k == paths.shape[1]:
         return paths
-    centres, _ = kmeans(paths.flatten(2), k, iters, init="first")
+    centres, _ = kmeans(paths.flatten(2), k, iters, init=distinct_first(paths)[:, :k])
     return centres.view(paths.shape[0], k, *paths.shape[2:])
+
+
+def distinct_first(paths: Tensor) -> Tensor:
+    """The order ``(B, S)`` of each row's samples ``(B, S, C, T)`` that puts those repeating no earlier
+    sample (:func:`~lerobot_sfm.metrics.repeated_samples`) first, then the repeats, each in draw order."""
+    return repeated_samples(paths).to(torch.uint8).argsort(dim=1, stable=True)
 
 
 def first_distinct(paths: Tensor, k: int) -> Tensor:
@@ -147,7 +159,7 @@ def first_distinct(paths: Tensor, k: int) -> Tensor:
     several times, and best-of-``k`` gains nothing from a guess it already has.
     """
     check_kept(k, paths.shape[1])
-    order = repeated_samples(paths).to(torch.uint8).argsort(dim=1, stable=True)[:, :k]
+    order = distinct_first(paths)[:, :k]
     return paths[torch.arange(len(paths), device=paths.device)[:, None], order]
 
 

@@ -431,6 +431,19 @@ def test_cluster_means_quantise_the_draws_better_than_draws_do():
         cluster_means(draws[:, :4], 5)
 
 
+def test_cluster_means_start_from_distinct_draws():
+    """A row whose first two draws are the same path: started from the first k draws, two centres
+    would be the same forecast at every step; started from the first k distinct draws, all k differ
+    and the repeat's cluster is the next distinct draw's."""
+    draws = torch.tensor([0.0, 0.0, 5.0, 10.0, 10.5]).view(1, 5, 1, 1)  # (B, S, C, T): 0.0 twice
+    as_drawn = kmeans(draws.flatten(2), 3, iters=20, init="first")[0]
+    assert as_drawn[0, 0].item() == as_drawn[0, 1].item(), "what the first three draws would start"
+    means = cluster_means(draws, 3)
+    assert sorted(means.flatten().tolist()) == [0.0, 5.0, 10.25]
+    with pytest.raises(ValueError, match=r"seed indices must be \(B, k\) = \(1, 3\)"):
+        kmeans(draws.flatten(2), 3, init=torch.tensor([[0, 2]]))
+
+
 def test_kmeans_starts_from_the_first_points_or_the_farthest():
     """Two tight clusters, the first two points both in the first: ``init="first"`` starts there
     and still separates them; the farthest-point start seeds one in each; both end at the
