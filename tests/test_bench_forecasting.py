@@ -433,8 +433,8 @@ def test_cluster_means_quantise_the_draws_better_than_draws_do():
 
 def test_cluster_means_start_from_distinct_draws():
     """A row whose first two draws are the same path: started from the first k draws, two centres
-    would be the same forecast at every step; started from the first k distinct draws, all k differ
-    and the repeat's cluster is the next distinct draw's."""
+    would be the same forecast at every step; started from the first k distinct draws (the repeat
+    passed over for 10.0), all k differ and end at the three clusters' means."""
     draws = torch.tensor([0.0, 0.0, 5.0, 10.0, 10.5]).view(1, 5, 1, 1)  # (B, S, C, T): 0.0 twice
     as_drawn = kmeans(draws.flatten(2), 3, iters=20, init="first")[0]
     assert as_drawn[0, 0].item() == as_drawn[0, 1].item(), "what the first three draws would start"
