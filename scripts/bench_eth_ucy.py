@@ -552,6 +552,8 @@ def row_settings(
         made_by["pool"] = args.pool
     if args.keep != "representatives":  # as above
         made_by["keep"] = args.keep
+    if args.keep == "means":  # cluster_means starts from the first distinct draws, where rows saved
+        made_by["means_start"] = "distinct"  # before started from the first draws: those score again
     if method == "nearest futures":
         made_by["nearest"] = lookup_settings(args)
     if getattr(args, "from_nearest", None) and method in ("sfm", "dense"):  # B2 only; as above
@@ -567,6 +569,7 @@ SAMPLING_SETTINGS = (
     "temperature",
     "pool",
     "keep",
+    "means_start",
     "nearest",
     "from_nearest",
 )

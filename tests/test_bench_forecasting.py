@@ -362,6 +362,16 @@ def test_bench_rows_are_reused_across_processes_and_only_with_the_same_settings(
         return bench.settings(parser.parse_args(["--out", str(out), "--smoke", *flags]))
 
     assert "time_shift" not in settings()["net"], "rows saved before the option existed stay reusable"
+
+    def made_by(*flags):
+        parser = argparse.ArgumentParser()
+        bench.add_common_args(parser)
+        args = parser.parse_args(["--out", str(out), "--smoke", *flags])
+        return bench.row_settings(args, bench.settings(args), "dense", None, {}, torch.zeros(1, 2, 20))
+
+    means = made_by("--pool", "100", "--keep", "means")
+    assert means["means_start"] == "distinct", "rows of means from the first draws are not reused"
+    assert bench.training_settings(means) == bench.training_settings(made_by()), "nor is the model refitted"
     for method in ("sfm", "dense"):
         assert bench.build(method, 2, 8, 12, settings("--time-shift", "3")).config.time_shift == 3.0
     assert "flow_space" not in settings()["sfm"], "rows saved before the option existed stay reusable"
