@@ -56,3 +56,31 @@ def mirror_rows(x: Tensor, matrix: Tensor, offset: Tensor, rows: Tensor) -> Tens
     ``(B,)`` is True, the other rows as they were."""
     mirrored = x @ matrix.T.to(x) + offset.to(x)
     return torch.where(rows.view(-1, *([1] * (x.dim() - 1))), mirrored, x)
+
+
+SYMMETRIES = ("mirror", "reverse")
+
+
+def with_symmetries(windows: Tensor, symmetries: Sequence[str]) -> Tensor:
+    """``windows`` ``(N, C >= 2, T)`` and their images under ``symmetries`` (a subset of
+    :data:`SYMMETRIES`), ``N * 2 ** len(set(symmetries))`` windows, the originals first.
+
+    Where the data have no preferred side or direction of time, every window's images are as valid
+    as the window: ``"mirror"`` negates the second coordinate (the path reflected about the first
+    axis; a frame that turns each window to its own heading then sees it reflected about that
+    heading), and ``"reverse"`` plays the window backwards (its last steps become the observed
+    prefix of a walk the other way). Both together also give the mirrored reversals.
+    """
+    unknown = [s for s in symmetries if s not in SYMMETRIES]
+    if unknown:
+        raise ValueError(f"unknown symmetries {unknown}: choose from {list(SYMMETRIES)}")
+    if windows.dim() != 3 or windows.shape[1] < 2:
+        raise ValueError(f"windows must be (N, C >= 2, T), got {tuple(windows.shape)}")
+    out = [windows]
+    if "reverse" in symmetries:
+        out.append(windows.flip(-1))
+    if "mirror" in symmetries:
+        sign = torch.ones(windows.shape[1], 1, dtype=windows.dtype)
+        sign[1] = -1
+        out += [w * sign for w in out]
+    return torch.cat(out)

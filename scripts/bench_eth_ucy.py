@@ -46,6 +46,7 @@ from bench_args import package_versions
 from torch import Tensor
 from tqdm.auto import tqdm
 
+from lerobot_sfm.augment import SYMMETRIES, with_symmetries
 from lerobot_sfm.forecast import (
     KEEP,
     KMEANS_INITS,
@@ -319,6 +320,8 @@ def settings(args: argparse.Namespace) -> dict:
         cfg["retries"] = args.retries
     if getattr(args, "neighbours", 0):  # as above; only B2 has other agents to read
         cfg["neighbours"] = args.neighbours
+    if getattr(args, "symmetries", None):  # as above; B2 only
+        cfg["symmetries"] = sorted(set(args.symmetries))
     if args.tune_steps:  # as above
         cfg["tune"] = {
             "steps": 2 if args.smoke else args.tune_steps,
@@ -979,6 +982,15 @@ def main(argv: list[str] | None = None) -> int:
         "--nearest-neighbours x --nearest-pace-floor); one T picked on val with the guidance and "
         "temperature; default: from noise",
     )
+    p.add_argument(
+        "--symmetries",
+        nargs="+",
+        choices=SYMMETRIES,
+        default=[],
+        help="train every method (the lookup's database too) on the training windows and their images: "
+        "'mirror' reflects each path (y -> -y), 'reverse' plays it backwards "
+        "(lerobot_sfm.augment.with_symmetries); default: the windows as they are",
+    )
     add_common_args(p)
     args = p.parse_args(argv)
     if args.from_nearest is not None:
@@ -986,6 +998,10 @@ def main(argv: list[str] | None = None) -> int:
             p.error(f"--from-nearest times must be in (0, 1) (0: from noise alone), got {args.from_nearest}")
         if args.pool is not None:
             p.error("--from-nearest gives each of the --samples paths its own start: it does not take --pool")
+    if args.symmetries and args.neighbours:
+        p.error(
+            "--symmetries has no images of the other agents (a reversed window's would be their futures): drop --neighbours"
+        )
     package_versions()  # the code and packages this run starts with (read once)
     torch.set_num_threads(args.threads)
     cfg = settings(args)
@@ -998,12 +1014,12 @@ def main(argv: list[str] | None = None) -> int:
             splits[split], around[split] = split_windows(
                 scene, split, args.root, args.social_gan, args.neighbours
             )
-        train = splits["train"]
+        train = with_symmetries(splits["train"], args.symmetries)
         test, around["test"] = subsample(splits["test"], limit, around.get("test"))
         val, around["val"] = subsample(splits["val"], limit or args.val_windows, around.get("val"))
         speed = {"train": mean_step(train), "test": mean_step(test)}
         print(
-            f"[{scene}] train {len(train)}, val {len(val)} (for guidance), test {len(test)} windows; "
+            f"[{scene}] train {len(splits['train'])} ({len(train)} with their images), val {len(val)} (for guidance), test {len(test)} windows; "
             f"mean step {speed['train']:.3f} m (train), {speed['test']:.3f} m (test)",
             flush=True,
         )
@@ -1011,7 +1027,9 @@ def main(argv: list[str] | None = None) -> int:
             row = run_method(
                 method, train, val, test, OBS, args, cfg, label=method, group=scene, neighbours=around
             )
-            row.update(scene=scene, train_windows=len(train), mean_step_m=speed)
+            row.update(scene=scene, train_windows=len(splits["train"]), mean_step_m=speed)
+            if args.symmetries:
+                row["train_windows_with_images"] = len(train)
             rows.append(row)
             print(f"[{scene}] {method}: minADE {row['ade']:.3f} m, minFDE {row['fde']:.3f} m", flush=True)
 

@@ -1,5 +1,6 @@
-"""Mirror augmentation: the reflection map, PushT's symmetry checked against gym-pusht, and the
-policy's mirroring of normalized batches checked through LeRobot's own normalizer."""
+"""Mirror augmentation: the reflection map, PushT's symmetry checked against gym-pusht, the
+policy's mirroring of normalized batches checked through LeRobot's own normalizer, and the mirrored
+and reversed images of forecasting windows."""
 
 import numpy as np
 import pytest
@@ -7,7 +8,7 @@ import torch
 from lerobot_policy_sfm import SFMConfig, SFMPolicy, make_sfm_pre_post_processors
 from test_policy import SMALL, features
 
-from lerobot_sfm.augment import in_normalized_units, mirror_rows, reflection_affine
+from lerobot_sfm.augment import in_normalized_units, mirror_rows, reflection_affine, with_symmetries
 from lerobot_sfm.data.pusht import MIRROR_KEYPOINT_ORDER, MIRROR_LINE, PushTRenderer
 
 PUSHT_MIRROR = dict(mirror_line=list(MIRROR_LINE), mirror_keypoint_order=list(MIRROR_KEYPOINT_ORDER))
@@ -157,3 +158,21 @@ def test_mirror_without_stats_or_with_images_is_refused():
         )
     with pytest.raises(ValueError, match="set mirror_line too"):
         SFMConfig(device="cpu", **SMALL, mirror_keypoint_order=[1, 0])
+
+
+def test_with_symmetries_adds_each_windows_mirror_image_and_reversal():
+    windows = torch.randn(3, 2, 5).cumsum(-1)
+    assert torch.equal(with_symmetries(windows, []), windows)
+    mirrored = with_symmetries(windows, ["mirror"])
+    assert mirrored.shape == (6, 2, 5) and torch.equal(mirrored[:3], windows)
+    torch.testing.assert_close(mirrored[3:], torch.stack([windows[:, 0], -windows[:, 1]], 1))
+    both = with_symmetries(windows, ["reverse", "mirror", "mirror"])  # a repeat adds nothing
+    assert both.shape == (12, 2, 5)
+    flipped = torch.stack([windows[:, 0].flip(-1), -windows[:, 1].flip(-1)], 1)
+    torch.testing.assert_close(both[9:], flipped)  # the mirrored reversals
+    steps = both.diff(dim=-1).norm(dim=1)  # every image walks the same step lengths
+    torch.testing.assert_close(steps.sort(-1).values, steps[:3].repeat(4, 1).sort(-1).values)
+    with pytest.raises(ValueError, match=r"unknown symmetries \['rotate'\]"):
+        with_symmetries(windows, ["rotate"])
+    with pytest.raises(ValueError, match=r"\(N, C >= 2, T\)"):
+        with_symmetries(windows[:, :1], ["mirror"])

@@ -17,6 +17,7 @@ import pytest
 import torch
 from test_bench_generation import assert_records_its_environment, script
 
+from lerobot_sfm.augment import with_symmetries
 from lerobot_sfm.dense import DenseFlowConfig, DenseFlowModel
 from lerobot_sfm.forecast import (
     PACE_FLOOR,
@@ -302,6 +303,28 @@ def test_bench_eth_ucy_starts_the_flows_from_the_nearest_futures_with_a_time_pic
         assert proc.returncode == 2 and says in proc.stderr, proc.stderr
 
 
+def test_bench_eth_ucy_trains_every_method_on_the_windows_and_their_images(shared_data, tmp_path):
+    """``--symmetries mirror reverse``: the lookup's database and the flows' training windows are the
+    training windows and their three images; the saved model records it, and a row without them is
+    never mixed in."""
+    out, root = tmp_path / "b2", ["--root", str(shared_data / "eth_ucy"), "--scenes", "hotel"]
+    args = [*root, "--methods", "nearest futures", "dense", "--reuse", "--symmetries", "mirror", "reverse"]
+    result, _ = run_script("bench_eth_ucy.py", out, *args)
+    for r in result["results"]:
+        assert r["train_windows_with_images"] == 4 * r["train_windows"] > 0
+    _, extra = Forecaster.load(out / "models" / "hotel__dense.pt")
+    assert extra["training"]["cfg"]["symmetries"] == ["mirror", "reverse"]
+    assert extra["training"]["windows"][0] == 4 * result["results"][1]["train_windows"]
+    cmd = [sys.executable, str(REPO / "scripts" / "bench_eth_ucy.py"), "--smoke", "--no-progress"]
+    cmd += ["--out", str(out), *args[:-3]]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120, cwd=REPO)
+    assert proc.returncode != 0 and "differ" in proc.stderr and "without --reuse" in proc.stderr
+    proc = subprocess.run(
+        [*cmd, "--symmetries", "mirror", "--neighbours", "2"], capture_output=True, text=True
+    )
+    assert proc.returncode == 2 and "drop --neighbours" in proc.stderr, proc.stderr
+
+
 def test_bench_rows_are_reused_across_processes_and_only_with_the_same_settings(shared_data, tmp_path):
     """Scenes split over two processes, then one --reuse run assembles the table from their rows."""
     out, root = tmp_path / "b2", ["--root", str(shared_data / "eth_ucy")]
@@ -506,6 +529,19 @@ def test_nearest_futures_start_their_clusters_from_the_nearest_prefixes_futures(
     torch.testing.assert_close(first.predict(observed, 1), farthest.predict(observed, 1))
     with pytest.raises(ValueError, match="unknown init"):
         NearestFutures(OBS, L - OBS, init="random")
+
+
+def test_nearest_futures_of_mirrored_windows_forecast_the_turn_the_training_never_took():
+    """Every training walker bends left: a prefix bending right has only left turns among its
+    neighbours, until the database holds the windows' mirror images too."""
+    t = torch.arange(L, dtype=torch.float32) - (OBS - 1)
+    left = torch.stack([torch.stack([t, 0.02 * k * (t + OBS - 1) ** 2]) for k in range(1, 9)])
+    right = left[3:4] * torch.tensor([1.0, -1.0])[:, None]
+    for symmetries, best in (([], 1.0), (["mirror"], 1e-4)):
+        nf = NearestFutures(OBS, L - OBS, neighbours=1, pace_floor=0.1)
+        got = nf.fit(with_symmetries(left, symmetries)).predict(right[..., :OBS], num_samples=1)
+        miss = (got[:, 0] - right[..., OBS:]).norm(dim=1).mean()
+        assert (miss > best) if not symmetries else (miss < best), (symmetries, float(miss))
 
 
 def test_nearest_futures_check_their_input():
