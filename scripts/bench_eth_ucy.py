@@ -1018,8 +1018,9 @@ def main(argv: list[str] | None = None) -> int:
         test, around["test"] = subsample(splits["test"], limit, around.get("test"))
         val, around["val"] = subsample(splits["val"], limit or args.val_windows, around.get("val"))
         speed = {"train": mean_step(train), "test": mean_step(test)}
+        images = f" ({len(train)} with their images)" if args.symmetries else ""
         print(
-            f"[{scene}] train {len(splits['train'])} ({len(train)} with their images), val {len(val)} (for guidance), test {len(test)} windows; "
+            f"[{scene}] train {len(splits['train'])}{images}, val {len(val)} (for guidance), test {len(test)} windows; "
             f"mean step {speed['train']:.3f} m (train), {speed['test']:.3f} m (test)",
             flush=True,
         )
