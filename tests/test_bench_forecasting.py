@@ -320,7 +320,11 @@ def test_bench_eth_ucy_trains_every_method_on_the_windows_and_their_images(share
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120, cwd=REPO)
     assert proc.returncode != 0 and "differ" in proc.stderr and "without --reuse" in proc.stderr
     proc = subprocess.run(
-        [*cmd, "--symmetries", "mirror", "--neighbours", "2"], capture_output=True, text=True
+        [*cmd, "--symmetries", "mirror", "--neighbours", "2"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=REPO,
     )
     assert proc.returncode == 2 and "drop --neighbours" in proc.stderr, proc.stderr
 
@@ -537,11 +541,12 @@ def test_nearest_futures_of_mirrored_windows_forecast_the_turn_the_training_neve
     t = torch.arange(L, dtype=torch.float32) - (OBS - 1)
     left = torch.stack([torch.stack([t, 0.02 * k * (t + OBS - 1) ** 2]) for k in range(1, 9)])
     right = left[3:4] * torch.tensor([1.0, -1.0])[:, None]
-    for symmetries, best in (([], 1.0), (["mirror"], 1e-4)):
+    miss = {}
+    for symmetries in ((), ("mirror",)):
         nf = NearestFutures(OBS, L - OBS, neighbours=1, pace_floor=0.1)
         got = nf.fit(with_symmetries(left, symmetries)).predict(right[..., :OBS], num_samples=1)
-        miss = (got[:, 0] - right[..., OBS:]).norm(dim=1).mean()
-        assert (miss > best) if not symmetries else (miss < best), (symmetries, float(miss))
+        miss[symmetries] = float((got[:, 0] - right[..., OBS:]).norm(dim=1).mean())
+    assert miss[()] > 1.0 and miss[("mirror",)] < 1e-4, miss  # the mirrored k = 4 walker is its own future
 
 
 def test_nearest_futures_check_their_input():
