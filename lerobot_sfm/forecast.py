@@ -174,8 +174,12 @@ class NearestFutures:
     the prefix's overall motion points along the first axis (:func:`~lerobot_sfm.frames.heading_angle`,
     the plane of the first two coordinates) and divided by its pace (the prefix's mean step,
     :func:`~lerobot_sfm.frames.pace`), or by ``pace_floor`` (physical units) where the pace is below
-    it, so that a walker standing still does not have its jitter blown up to a walk. A prefix's
-    ``neighbours`` nearest training prefixes in that frame (Euclidean) give their futures, and
+    it, so that a walker standing still does not have its jitter blown up to a walk; with
+    ``frame_steps`` S, heading and pace are those of the prefix's last S points only, so that a walker
+    who has just turned or slowed is framed by how they move now. A prefix's ``neighbours`` nearest
+    training prefixes in that frame give their futures: Euclidean, each observed step's point
+    weighted from ``first_step_weight`` (the first) rising linearly to 1 (the last), so that a
+    match on the latest steps counts more than one on where the walker was seconds ago; and
     :func:`kmeans` of those futures gives the K forecasts, turned and scaled back into the prefix's
     own frame. ``init="farthest"`` starts k-means from farthest-point seeds (outlying futures among
     them), ``"first"`` from the futures of the K nearest prefixes (the neighbours come nearest
@@ -195,6 +199,8 @@ class NearestFutures:
         iters: int = 20,
         chunk: int = 256,
         init: str = "farthest",
+        first_step_weight: float = 1.0,
+        frame_steps: int | None = None,
     ) -> None:
         check_kmeans_init(init)
         if obs_len < 2 or pred_len < 1:
@@ -204,16 +210,28 @@ class NearestFutures:
                 "need neighbours >= 1, pace_floor > 0, iters >= 0 and chunk >= 1, got "
                 f"{neighbours}, {pace_floor}, {iters} and {chunk}"
             )
+        frame_steps = obs_len if frame_steps is None else frame_steps
+        if not 0 < first_step_weight <= 1 or not 2 <= frame_steps <= obs_len:
+            raise ValueError(
+                f"need 0 < first_step_weight <= 1 and frame_steps in 2..{obs_len} (the observed steps), "
+                f"got {first_step_weight} and {frame_steps}"
+            )
         self.obs_len, self.pred_len = obs_len, pred_len
         self.neighbours, self.pace_floor, self.iters, self.chunk = neighbours, pace_floor, iters, chunk
-        self.init = init
-        self.prefixes: Tensor | None = None  # (N, C * obs_len), walker frame
+        self.init, self.first_step_weight, self.frame_steps = init, first_step_weight, frame_steps
+        self.key_weights = torch.linspace(first_step_weight, 1.0, obs_len)  # (T_obs,), on each step's point
+        self.prefixes: Tensor | None = None  # (N, C * obs_len), walker frame, as search keys
         self.futures: Tensor | None = None  # (N, C * pred_len), walker frame
 
     def walker_frame(self, observed: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """The anchor ``(B, C, 1)``, turn ``(B,)`` and scale ``(B,)`` that take windows with these
         prefixes ``(B, C, T_obs)`` to their walkers' frames: ``rotate_plane(x - anchor, -turn) / scale``."""
-        return observed[..., -1:], heading_angle(observed), pace(observed).clamp(min=self.pace_floor)
+        recent = observed[..., -self.frame_steps :]
+        return observed[..., -1:], heading_angle(recent), pace(recent).clamp(min=self.pace_floor)
+
+    def keys(self, prefixes: Tensor) -> Tensor:
+        """The search keys ``(B, C * T_obs)`` of prefixes ``(B, C, T_obs)`` already in their walkers' frames."""
+        return (prefixes * self.key_weights.to(prefixes)).flatten(1)
 
     def _check(self, x: Tensor, steps: int, what: str) -> None:
         if x.dim() != 3 or x.shape[1] < 2 or x.shape[2] != steps:
@@ -225,7 +243,7 @@ class NearestFutures:
         self._check(windows, self.obs_len + self.pred_len, "training windows")
         anchor, turn, scale = self.walker_frame(windows[..., : self.obs_len])
         y = rotate_plane(windows - anchor, -turn) / scale[:, None, None]
-        self.prefixes = y[..., : self.obs_len].flatten(1)
+        self.prefixes = self.keys(y[..., : self.obs_len])
         self.futures = y[..., self.obs_len :].flatten(1)
         return self
 
@@ -245,7 +263,7 @@ class NearestFutures:
                 f"got {num_samples}"
             )
         anchor, turn, scale = self.walker_frame(observed)
-        keys = (rotate_plane(observed - anchor, -turn) / scale[:, None, None]).flatten(1)
+        keys = self.keys(rotate_plane(observed - anchor, -turn) / scale[:, None, None])
         out = []
         for i in range(0, len(keys), self.chunk):  # a chunk's distances to every training prefix at once
             near = (

@@ -35,6 +35,7 @@ The helpers below are shared with ``bench_3d.py`` and ``bench_ablations.py`` (sa
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import math
 import sys
@@ -257,6 +258,21 @@ def add_common_args(p: argparse.ArgumentParser, default_steps: int = 3000) -> No
         help="'nearest futures' (and --from-nearest's lookup): k-means of the neighbours' futures starts "
         "from farthest-point seeds, or from the futures of the --samples nearest prefixes",
     )
+    p.add_argument(
+        "--nearest-first-step-weight",
+        type=float,
+        nargs="+",
+        default=[1.0],
+        help="'nearest futures': the weight of the first observed step's point in the prefix distance "
+        "(rising linearly to 1 at the last; 1: every step alike), one picked on val with the others",
+    )
+    p.add_argument(
+        "--nearest-frame-steps",
+        type=int,
+        nargs="+",
+        help="'nearest futures': the walker frame's heading and pace are those of the prefix's last S "
+        "observed points (default: the whole prefix), one picked on val with the others",
+    )
     p.add_argument("--val-windows", type=int, default=256, help="validation windows for picking guidance")
     p.add_argument("--eval-batch", type=int, default=256, help="windows per sampling chunk")
     p.add_argument("--seed", type=int, default=0)
@@ -345,11 +361,16 @@ def settings(args: argparse.Namespace) -> dict:
 
 def lookup_settings(args: argparse.Namespace) -> dict:
     """The grid of the ``nearest futures`` lookup (its row, ``--from-nearest``'s starts, ``--tune-nearest``'s
-    teacher): ``--nearest-neighbours`` and ``--nearest-pace-floor``, and ``--nearest-init`` only where it
-    is not the default, so that rows and models saved before the option existed stay reusable."""
+    teacher): ``--nearest-neighbours`` and ``--nearest-pace-floor``, and ``--nearest-init``,
+    ``--nearest-first-step-weight`` and ``--nearest-frame-steps`` only where they are not the defaults,
+    so that rows and models saved before those options existed stay reusable."""
     grid = {"neighbours": args.nearest_neighbours, "pace_floor": args.nearest_pace_floor}
     if args.nearest_init != "farthest":
         grid["init"] = args.nearest_init
+    if args.nearest_first_step_weight != [1.0]:
+        grid["first_step_weight"] = args.nearest_first_step_weight
+    if args.nearest_frame_steps:
+        grid["frame_steps"] = args.nearest_frame_steps
     return grid
 
 
@@ -636,7 +657,7 @@ def evaluate_method(
         init_from = None
         if init_times != [0.0]:  # the lookup the paths start from, its setting picked on val as its row's
             init_from = pick_nearest(train, val, obs, args, lookup_settings(args))[0]
-            row["from_nearest"] = {"neighbours": init_from.neighbours, "pace_floor": init_from.pace_floor}
+            row["from_nearest"] = lookup_picked(init_from)
         grid = [(g, t, i) for i in init_times for t in temperatures for g in dict.fromkeys(args.guidance)]
 
         def name(g: float, t: float, i: float) -> str | float:  # guidance alone while the rest stay off
@@ -714,24 +735,49 @@ def pick_nearest(
     train: Tensor, val: Tensor, obs: int, args: argparse.Namespace, grid: dict
 ) -> tuple[NearestFutures, dict[str, float]]:
     """:class:`NearestFutures` on ``train`` with the setting of ``grid`` (:func:`lookup_settings`:
-    ``{"neighbours": [...], "pace_floor": [...]}``, and the k-means start ``"init"`` where it is not the
-    default) of the best best-of-K minADE on ``val``, and every setting's score."""
+    ``{"neighbours": [...], "pace_floor": [...]}``, and ``"init"``, ``"first_step_weight"`` and
+    ``"frame_steps"`` where they are not the defaults) of the best best-of-K minADE on ``val``, and
+    every setting's score."""
     init = grid.get("init", "farthest")
+    axes = {  # the grid's axes, each setting a dict of NearestFutures' arguments
+        "pace_floor": grid["pace_floor"],
+        "neighbours": grid["neighbours"],
+        "first_step_weight": grid.get("first_step_weight", [1.0]),
+        "frame_steps": grid.get("frame_steps", [None]),  # None: the whole prefix
+    }
+    settings = [
+        dict(zip(axes, v, strict=True)) for v in itertools.product(*(dict.fromkeys(a) for a in axes.values()))
+    ]
 
-    def made(n: int, f: float) -> NearestFutures:
-        return NearestFutures(obs, train.shape[-1] - obs, n, f, chunk=args.eval_batch, init=init).fit(train)
+    def made(setting: dict) -> NearestFutures:
+        return NearestFutures(obs, train.shape[-1] - obs, chunk=args.eval_batch, init=init, **setting).fit(
+            train
+        )
 
-    def name(n: int, f: float) -> str:
-        return f"neighbours {n}, pace floor {f}"
+    def name(setting: dict) -> str:  # the two later axes named only where the grid has them
+        words = f"neighbours {setting['neighbours']}, pace floor {setting['pace_floor']}"
+        for key in ("first_step_weight", "frame_steps"):
+            if key in grid:
+                words += f", {key.replace('_', ' ')} {setting[key]}"
+        return words
 
-    settings = [(n, f) for f in dict.fromkeys(grid["pace_floor"]) for n in dict.fromkeys(grid["neighbours"])]
     score = {}
     if len(settings) > 1 and len(val):
-        for n, f in settings:
-            score[name(n, f)] = float(
-                best_of(made(n, f), val, obs, args.samples, args.eval_batch, 0)[0].mean()
+        for setting in settings:
+            score[name(setting)] = float(
+                best_of(made(setting), val, obs, args.samples, args.eval_batch, 0)[0].mean()
             )
-    return made(*min(settings, key=lambda nf: score.get(name(*nf), 0.0))), score
+    return made(min(settings, key=lambda setting: score.get(name(setting), 0.0))), score
+
+
+def lookup_picked(nearest: NearestFutures) -> dict:
+    """The setting a :func:`pick_nearest` lookup was made with, as its row records it."""
+    return {
+        "neighbours": nearest.neighbours,
+        "pace_floor": nearest.pace_floor,
+        "first_step_weight": nearest.first_step_weight,
+        "frame_steps": nearest.frame_steps,
+    }
 
 
 def nearest_futures(
@@ -745,8 +791,7 @@ def nearest_futures(
     return {
         "train_s": 0.0,
         "eval_s": time.perf_counter() - start,
-        "neighbours": nearest.neighbours,
-        "pace_floor": nearest.pace_floor,
+        **lookup_picked(nearest),
         "val_min_ade": score,
         "guidance": None,
         "samples": args.samples,
@@ -841,7 +886,7 @@ def fitted_forecaster(
             return torch.cat([w[:, None, :, obs:], nearest.predict(w[..., :obs], tune["k"])], 1)
 
         targets = own_and_nearest_futures
-        teacher = {"tune_nearest": {"neighbours": nearest.neighbours, "pace_floor": nearest.pace_floor}}
+        teacher = {"tune_nearest": lookup_picked(nearest)}
         print(
             f"[{method}] tuning towards each prefix's nearest futures too ({teacher['tune_nearest']})",
             flush=True,

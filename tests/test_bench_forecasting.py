@@ -368,6 +368,16 @@ def test_bench_rows_are_reused_across_processes_and_only_with_the_same_settings(
         first = [*nearest, "--nearest-init", "first"]
         run_script("bench_eth_ucy.py", out, *root, "--scenes", "eth", "--reuse", *first, stdout=printed)
         assert (": reused " in printed[0]) == reused
+    # the prefix distance's step weights and the frame's last steps are grid axes too, recorded in the row
+    recent = [*nearest, "--nearest-first-step-weight", "1", "0.1", "--nearest-frame-steps", str(OBS), "5"]
+    printed = []
+    result, _ = run_script(
+        "bench_eth_ucy.py", out, *root, "--scenes", "eth", "--reuse", *recent, stdout=printed
+    )
+    row = result["results"][0]
+    assert ": reused " not in printed[0] and len(row["val_min_ade"]) == 4
+    picked = f"first step weight {row['first_step_weight']}, frame steps {row['frame_steps']}"
+    assert min(row["val_min_ade"], key=row["val_min_ade"].get) == f"neighbours 50, pace floor 0.3, {picked}"
     proc = subprocess.run(
         [*cmd[:-2], "--residual", "--methods", "sfm"], capture_output=True, text=True, timeout=120, cwd=REPO
     )
@@ -549,6 +559,38 @@ def test_nearest_futures_of_mirrored_windows_forecast_the_turn_the_training_neve
     assert miss[()] > 1.0 and miss[("mirror",)] < 1e-4, miss  # the mirrored k = 4 walker is its own future
 
 
+def test_nearest_futures_weigh_the_latest_steps_of_the_prefix_more():
+    """Two training walkers each match a straight prefix but for one detour: the left-turner's late
+    (at its second-last step), the right-turner's early (its second and third steps, by more in all).
+    Every step alike, the left-turner is nearer; with the first step weighted 0.1, the right-turner."""
+    t = torch.arange(L, dtype=torch.float32) - (OBS - 1)
+    straight = torch.stack([t, torch.zeros(L)])
+    late, early = straight.clone(), straight.clone()
+    late[1, OBS - 2], early[1, 1:3] = 0.5, 0.5
+    late[1, OBS:], early[1, OBS:] = t[OBS:] ** 2 / 4, -(t[OBS:] ** 2) / 4  # left, right
+    bends = {}
+    for weight in (1.0, 0.1):
+        nf = NearestFutures(OBS, L - OBS, neighbours=1, pace_floor=0.1, first_step_weight=weight)
+        bends[weight] = float(
+            nf.fit(torch.stack([late, early])).predict(straight[None, :, :OBS], 1)[0, 0, 1, -1]
+        )
+    assert bends[1.0] > 1.0 and bends[0.1] < -1.0, bends
+
+
+def test_nearest_futures_frame_a_walker_by_their_latest_steps():
+    """A walker who speeds up from 0.5 to 1.5 a step, against a database of one walker at 1 a step:
+    framed by the whole prefix the forecast keeps the prefix's mean pace (5.5 / 7 a step); framed by
+    its last three points, the pace it walks at now (1.5)."""
+    t = torch.arange(L, dtype=torch.float32)
+    database = torch.stack([t, torch.zeros(L)])[None]
+    steps = torch.tensor([0.5] * 5 + [1.5] * 2)  # the prefix's seven steps: five slow, two fast
+    observed = torch.stack([torch.cat([torch.zeros(1), steps.cumsum(0)]), torch.zeros(OBS)])[None]
+    for frame_steps, pace_now in ((None, 5.5 / 7), (3, 1.5)):
+        nf = NearestFutures(OBS, L - OBS, neighbours=1, pace_floor=0.1, frame_steps=frame_steps).fit(database)
+        future = torch.cat([observed[..., -1:], nf.predict(observed, 1)[:, 0]], -1)
+        torch.testing.assert_close(future.diff(dim=-1).norm(dim=1), torch.full((1, L - OBS), pace_now))
+
+
 def test_nearest_futures_check_their_input():
     nf = NearestFutures(OBS, L - OBS, neighbours=4)
     windows = curves(6)
@@ -567,6 +609,10 @@ def test_nearest_futures_check_their_input():
         nf.predict(torch.zeros(1, 3, OBS))
     with pytest.raises(ValueError, match="pace_floor > 0"):
         NearestFutures(OBS, L - OBS, pace_floor=0.0)
+    with pytest.raises(ValueError, match="first_step_weight <= 1"):
+        NearestFutures(OBS, L - OBS, first_step_weight=0.0)
+    with pytest.raises(ValueError, match=rf"frame_steps in 2\.\.{OBS}"):
+        NearestFutures(OBS, L - OBS, frame_steps=1)
 
 
 def test_forecaster_pool_keeps_representatives_of_its_draws():
