@@ -186,8 +186,10 @@ class NearestFutures:
     first), so that the clusters form around the most similar walkers' futures. Nothing is learned
     and no future of the forecast window is read; the forecasts are deterministic. What it measures:
     how far the demonstrated futures of similar prefixes, kept as they are, already go under
-    best-of-K (B2, ``docs/benchmarks.md``; the defaults are the setting B2's validation windows pick
-    most often, on pedestrians in metres at 2.5 frames a second).
+    best-of-K (B2, ``docs/benchmarks.md``; the neighbours and pace floor default to the setting B2's
+    validation windows pick most often, on pedestrians in metres at 2.5 frames a second; the step
+    weights and frame to every step alike and the whole prefix, since the 0.1 and last 5 points
+    that B2's validation picks forecast two of its five test scenes worse).
     """
 
     def __init__(

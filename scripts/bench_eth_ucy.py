@@ -1043,6 +1043,12 @@ def main(argv: list[str] | None = None) -> int:
             p.error(f"--from-nearest times must be in (0, 1) (0: from noise alone), got {args.from_nearest}")
         if args.pool is not None:
             p.error("--from-nearest gives each of the --samples paths its own start: it does not take --pool")
+    if not all(0 < w <= 1 for w in args.nearest_first_step_weight):
+        p.error(f"--nearest-first-step-weight must be in (0, 1], got {args.nearest_first_step_weight}")
+    if not all(2 <= s <= OBS for s in args.nearest_frame_steps or [OBS]):
+        p.error(
+            f"--nearest-frame-steps must be in 2..{OBS} (the observed steps), got {args.nearest_frame_steps}"
+        )
     if args.symmetries and args.neighbours:
         p.error(
             "--symmetries has no images of the other agents (a reversed window's would be their futures): drop --neighbours"

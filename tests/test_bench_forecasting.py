@@ -297,6 +297,8 @@ def test_bench_eth_ucy_starts_the_flows_from_the_nearest_futures_with_a_time_pic
     for bad, says in (
         (["--from-nearest", "1"], "must be in (0, 1)"),
         (["--from-nearest", "0.5", "--pool", "40"], "--pool"),
+        (["--nearest-first-step-weight", "0"], "must be in (0, 1]"),
+        (["--nearest-frame-steps", "1"], f"must be in 2..{OBS}"),
     ):
         cmd = [sys.executable, str(REPO / "scripts" / "bench_eth_ucy.py"), "--smoke", "--out", str(out), *bad]
         proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120, cwd=REPO)
