@@ -1024,7 +1024,7 @@ def main(argv: list[str] | None = None) -> int:
         metavar="T",
         help="sfm and dense start each sample's path at flow time T from one of the 'nearest futures' "
         "forecasts (Forecaster.predict(init=..., init_time=T); the lookup's setting picked on val from "
-        "--nearest-neighbours x --nearest-pace-floor); one T picked on val with the guidance and "
+        "the --nearest-* grid); one T picked on val with the guidance and "
         "temperature; default: from noise",
     )
     p.add_argument(
