@@ -523,7 +523,7 @@ def run_method(
         if saved["settings"] == made_by:
             print(f"[{group}] {label}: reused {path}", flush=True)
             return saved["row"]
-        if training_settings(saved["settings"]) != training_settings(made_by):
+        if trained_on(training_settings(saved["settings"])) != trained_on(training_settings(made_by)):
             changed = sorted(
                 k
                 for k in made_by.keys() | saved["settings"].keys()
@@ -602,6 +602,16 @@ SAMPLING_SETTINGS = (
 def training_settings(made_by: dict) -> dict:
     """What the trained model depends on: ``made_by`` without the sampling and scoring options."""
     return {k: v for k, v in made_by.items() if k not in SAMPLING_SETTINGS}
+
+
+def trained_on(training: dict) -> dict:
+    """``training`` settings as the model's weights read them: the fit and the best-of-K tuning read
+    the training windows alone, so the validation and test windows' counts and sums are left out (a
+    run that picks its settings on other ``--val-windows`` re-scores the saved model instead of
+    fitting it again), except where the tuning's teacher is picked on ``val`` (``tune.nearest``)."""
+    if (training["cfg"].get("tune") or {}).get("nearest"):
+        return training
+    return {**training, "windows": training["windows"][:1], "data_sum": training["data_sum"][:1]}
 
 
 def fit_settings(training: dict) -> dict:
@@ -939,7 +949,7 @@ def load_fitted(saved_model: tuple[Path, dict] | None) -> tuple[Forecaster | Non
     if saved_model is None or not saved_model[0].exists():
         return None, {}
     forecaster, extra = Forecaster.load(saved_model[0])
-    if extra.get("training") != saved_model[1]:
+    if "training" not in extra or trained_on(extra["training"]) != trained_on(saved_model[1]):
         return None, {}
     kept = ("train_s", "first_loss", "final_loss", "last_loss_mean", "best_loss_mean", "trained_lr")
     kept += ("tune_s", "tune_first_loss_mean", "tune_last_loss_mean", "tune_nearest")
@@ -1067,7 +1077,8 @@ def main(argv: list[str] | None = None) -> int:
             )
         train = with_symmetries(splits["train"], args.symmetries)
         test, around["test"] = subsample(splits["test"], limit, around.get("test"))
-        val, around["val"] = subsample(splits["val"], limit or args.val_windows, around.get("val"))
+        val_limit = min(limit, args.val_windows) if limit else args.val_windows
+        val, around["val"] = subsample(splits["val"], val_limit, around.get("val"))
         speed = {"train": mean_step(train), "test": mean_step(test)}
         images = f" ({len(train)} with their images)" if args.symmetries else ""
         print(

@@ -294,6 +294,12 @@ def test_bench_eth_ucy_starts_the_flows_from_the_nearest_futures_with_a_time_pic
     result, _ = run_script("bench_eth_ucy.py", out, *root, *flows, "--from-nearest", "0.7", stdout=printed)
     assert printed[0].count("re-scoring the model saved") == 2 and ": reused " not in printed[0]
     assert [r["init_time"] for r in result["results"]] == [0.7, 0.7]
+    printed = []  # the fits read only the training windows: other validation windows re-score them too
+    result, _ = run_script(
+        "bench_eth_ucy.py", out, *root, *flows, "--from-nearest", "0.7", "--val-windows", "2", stdout=printed
+    )
+    assert printed[0].count("re-scoring the model saved") == 2 and ": reused " not in printed[0]
+    assert "val 2 (for guidance)" in printed[0] and result["protocol"]["val_windows"] == 2
     for bad, says in (
         (["--from-nearest", "1"], "must be in (0, 1)"),
         (["--from-nearest", "0.5", "--pool", "40"], "--pool"),
