@@ -790,6 +790,33 @@ def lookup_picked(nearest: NearestFutures) -> dict:
     }
 
 
+def lookup_of_row(row_file: Path, train: Tensor, obs: int) -> NearestFutures:
+    """The ``nearest futures`` lookup as the saved row ``<out>/rows/<scene>__nearest_futures.json``
+    picked it (its neighbours, pace floor, step weights, frame and k-means start), fitted to
+    ``train`` (the scene's training windows) with the images the row's run added, so that pictures and
+    compositions draw the lookup a table row scored. Errors say where the file is another method's or
+    was made on other training windows (another scene or ``--root``)."""
+    saved = json.loads(row_file.read_text())
+    settings, row = saved["settings"], saved["row"]
+    if settings["method"] != "nearest futures":
+        raise SystemExit(f"{row_file} is a {settings['method']} row: pass a nearest futures row")
+    train = with_symmetries(train, settings["cfg"].get("symmetries") or [])
+    if round(float(train.double().sum()), 6) != settings["data_sum"][0]:
+        raise SystemExit(
+            f"{row_file} was made on other training windows: pass the row of this scene and --root"
+        )
+    nearest = NearestFutures(
+        obs,
+        train.shape[-1] - obs,
+        row["neighbours"],
+        row["pace_floor"],
+        init=settings["nearest"].get("init", "farthest"),
+        first_step_weight=row.get("first_step_weight", 1.0),  # rows saved before the options existed
+        frame_steps=row.get("frame_steps"),
+    )
+    return nearest.fit(train)
+
+
 def nearest_futures(
     train: Tensor, val: Tensor, test: Tensor, obs: int, args: argparse.Namespace, progress: bool, label: str
 ) -> dict:

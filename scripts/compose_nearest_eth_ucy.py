@@ -10,6 +10,10 @@ and both sets are scored best-of-20 on the test windows::
     .venv/bin/python scripts/compose_nearest_eth_ucy.py --scene zara1 \\
         --model runs/b2_seq_pace/models/zara1__sfm.pt --neighbours 100 --pace-floor 0.4
 
+``--nearest-row`` takes the lookup as a ``bench_eth_ucy.py`` row picked it instead (every setting it
+picked, its k-means start and its run's training images), e.g.
+``--nearest-row runs/b2_nearest_recent/rows/zara1__nearest_futures.json``.
+
 It prints the two rows and the mean distance between each forecast and its composition
 (``composition_miss_m``, metres a step); ``--out`` writes them as JSON too.
 """
@@ -22,7 +26,7 @@ import sys
 from pathlib import Path
 
 import torch
-from bench_eth_ucy import REPO, split_windows, subsample
+from bench_eth_ucy import REPO, lookup_of_row, lookup_picked, split_windows, subsample
 
 from lerobot_sfm.data.eth_ucy import OBS, SCENES
 from lerobot_sfm.forecast import Forecaster, NearestFutures
@@ -36,6 +40,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--model", type=Path, required=True, help="an sfm Forecaster saved by bench_eth_ucy.py")
     p.add_argument("--neighbours", type=int, default=400)
     p.add_argument("--pace-floor", type=float, default=0.4)
+    p.add_argument(
+        "--nearest-row",
+        type=Path,
+        help="a bench_eth_ucy.py nearest futures row (<out>/rows/<scene>__nearest_futures.json): "
+        "the lookup as it picked it, instead of --neighbours and --pace-floor",
+    )
     p.add_argument("--samples", type=int, default=20, help="K of best-of-K")
     p.add_argument("--windows", type=int, default=None, help="at most this many test windows (evenly spread)")
     p.add_argument("--threads", type=int, default=1)
@@ -48,7 +58,10 @@ def main(argv: list[str] | None = None) -> int:
     train = split_windows(args.scene, "train", args.root)[0]
     test = subsample(split_windows(args.scene, "test", args.root)[0], args.windows)
     observed, future = test[..., :OBS], test[..., OBS:]
-    nearest = NearestFutures(OBS, future.shape[-1], args.neighbours, args.pace_floor).fit(train)
+    if args.nearest_row is not None:
+        nearest = lookup_of_row(args.nearest_row, train, OBS)
+    else:
+        nearest = NearestFutures(OBS, future.shape[-1], args.neighbours, args.pace_floor).fit(train)
     paths = nearest.predict(observed, args.samples)  # (W, K, C, T_pred)
     windows = torch.cat([observed[:, None].expand(-1, args.samples, -1, -1), paths], -1).flatten(0, 1)
     composed = torch.cat(
@@ -61,8 +74,9 @@ def main(argv: list[str] | None = None) -> int:
     result = {
         "scene": args.scene,
         "model": str(args.model),
-        "neighbours": args.neighbours,
-        "pace_floor": args.pace_floor,
+        "nearest_row": None if args.nearest_row is None else str(args.nearest_row),
+        **lookup_picked(nearest),
+        "init": nearest.init,
         "windows": len(test),
         "rows": rows,
         "composition_miss_m": float((composed - paths).norm(dim=2).mean()),

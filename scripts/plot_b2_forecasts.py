@@ -14,6 +14,9 @@ per model, 0: from noise) starts each model's draws at flow time T from that bas
 
     .venv/bin/python scripts/plot_b2_forecasts.py runs/b2_seq_heading_pace/models/zara1__sfm.pt{,} \
         --nearest 100 0.4 --init-time 0 0.9 --scene zara1 --spread --out docs/img/b2_zara1_from_nearest.png
+
+``--nearest-row <out>/rows/<scene>__nearest_futures.json`` draws the lookup as that
+``bench_eth_ucy.py`` row picked it instead (every setting, its k-means start, its run's training images).
 """
 
 from __future__ import annotations
@@ -28,6 +31,8 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def main(argv: list[str] | None = None) -> int:
+    from bench_eth_ucy import lookup_of_row
+
     from lerobot_sfm import viz
     from lerobot_sfm.data.eth_ucy import FRAME_STEP, OBS, PRED, read_eth_ucy, tracks_to_windows
     from lerobot_sfm.forecast import Forecaster, NearestFutures
@@ -49,22 +54,31 @@ def main(argv: list[str] | None = None) -> int:
         help="also draw the nearest futures baseline with N neighbours and this pace floor (last)",
     )
     p.add_argument(
+        "--nearest-row",
+        type=Path,
+        help="as --nearest, the lookup as this bench_eth_ucy.py row picked it (<out>/rows/<scene>__nearest_futures.json)",
+    )
+    p.add_argument(
         "--init-time",
         type=float,
         nargs="+",
         help="one per model: start its draws at this flow time from the --nearest forecasts (0: from noise)",
     )
     args = p.parse_args(argv)
+    if args.nearest and args.nearest_row:
+        raise SystemExit("--nearest and --nearest-row both name the lookup to draw: pass one")
+    lookup = bool(args.nearest or args.nearest_row)
     init_times = args.init_time or [0.0] * len(args.models)
     if len(init_times) != len(args.models) or not all(0 <= t < 1 for t in init_times):
         raise SystemExit(
             f"--init-time needs one time in [0, 1) per model ({len(args.models)}), got {init_times}"
         )
-    if any(init_times) and not args.nearest:
+    if any(init_times) and not lookup:
         raise SystemExit(
-            "--init-time starts the draws from the nearest futures' forecasts: pass --nearest N FLOOR"
+            "--init-time starts the draws from the nearest futures' forecasts: pass --nearest N FLOOR "
+            "or --nearest-row"
         )
-    names = [path.name for path in args.models] + (["nearest futures"] if args.nearest else [])
+    names = [path.name for path in args.models] + (["nearest futures"] if lookup else [])
     labels = args.labels or names
     if len(labels) != len(names):
         raise SystemExit(f"--labels names {len(labels)} models, but {len(names)} are drawn: one name each")
@@ -80,7 +94,9 @@ def main(argv: list[str] | None = None) -> int:
         if forecaster.neighbours:
             raise SystemExit(f"{path} reads neighbours: this picture draws forecasters without them")
         loaded.append((path, forecaster))
-    if args.nearest:
+    if args.nearest_row:
+        loaded.append(("nearest futures", lookup_of_row(args.nearest_row, windows_of("train"), OBS)))
+    elif args.nearest:
         n, floor = int(args.nearest[0]), float(args.nearest[1])
         loaded.append(("nearest futures", NearestFutures(OBS, PRED, n, floor).fit(windows_of("train"))))
     if args.spread:
@@ -92,7 +108,7 @@ def main(argv: list[str] | None = None) -> int:
         )
         pick = min_ade(first, future).argsort(descending=True)[: args.panels]
     drawn = {}
-    guesses = loaded[-1][1].predict(observed[pick], 20) if args.nearest else None
+    guesses = loaded[-1][1].predict(observed[pick], 20) if lookup else None
     for i, ((path, forecaster), label) in enumerate(zip(loaded, labels, strict=True)):
         torch.manual_seed(args.seed)
         t0 = init_times[i] if i < len(init_times) else 0.0  # the baseline itself samples nothing

@@ -311,6 +311,74 @@ def test_bench_eth_ucy_starts_the_flows_from_the_nearest_futures_with_a_time_pic
         assert proc.returncode == 2 and says in proc.stderr, proc.stderr
 
 
+def test_pictures_and_compositions_draw_the_lookup_as_a_bench_row_picked_it(shared_data, tmp_path):
+    """``--nearest-row``: compose_nearest_eth_ucy.py and plot_b2_forecasts.py build the lookup of a
+    saved ``nearest futures`` row (its setting, k-means start and training images), so the composed
+    script scores the row's own test windows to the digit; another method's or scene's row is refused."""
+    out, root = tmp_path / "b2", ["--root", str(shared_data / "eth_ucy"), "--scenes", "eth"]
+    lookup = [
+        "--nearest-neighbours",
+        "40",
+        "--nearest-first-step-weight",
+        "0.3",
+        "--nearest-frame-steps",
+        "5",
+    ]
+    lookup += ["--nearest-init", "first", "--symmetries", "mirror"]  # one non-default setting: no pick on val
+    result, _ = run_script("bench_eth_ucy.py", out, *root, "--methods", "nearest futures", "sfm", *lookup)
+    row = {r["method"]: r for r in result["results"]}["nearest futures"]
+    assert (row["neighbours"], row["first_step_weight"], row["frame_steps"]) == (40, 0.3, 5)
+    row_file, model = out / "rows" / "eth__nearest_futures.json", out / "models" / "eth__sfm.pt"
+    compose = [sys.executable, str(REPO / "scripts" / "compose_nearest_eth_ucy.py"), "--scene", "eth"]
+    compose += [*root[:2], "--windows", str(row["test_windows"]), "--model", str(model)]
+
+    def composed(*flags: str) -> dict:
+        proc = subprocess.run(
+            [*compose, *flags, "--out", str(tmp_path / "c.json")],
+            capture_output=True,
+            text=True,
+            timeout=300,
+            cwd=REPO,
+        )
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        return json.loads((tmp_path / "c.json").read_text())
+
+    as_row = composed("--nearest-row", str(row_file))
+    assert as_row["rows"][0]["forecasts"] == "nearest futures" and as_row["init"] == "first"
+    assert (as_row["neighbours"], as_row["first_step_weight"], as_row["frame_steps"]) == (40, 0.3, 5)
+    assert math.isclose(as_row["rows"][0]["ade"], row["ade"], rel_tol=1e-5), (as_row["rows"], row)
+    assert math.isclose(as_row["rows"][0]["fde"], row["fde"], rel_tol=1e-5)
+    plain = composed("--neighbours", "40")  # the same neighbours without the rest of the row: another score
+    assert not math.isclose(plain["rows"][0]["ade"], row["ade"], rel_tol=1e-5)
+    plot = [sys.executable, str(REPO / "scripts" / "plot_b2_forecasts.py"), str(model), "--scene", "eth"]
+    plot += [*root[:2], "--panels", "2", "--spread", "--out", str(tmp_path / "draws.png")]
+    proc = subprocess.run(
+        [*plot, "--nearest-row", str(row_file), "--init-time", "0.9"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=REPO,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "nearest futures: minADE" in proc.stdout and (tmp_path / "draws.png").stat().st_size > 0
+    hotel = tmp_path / "hotel.json"  # the row's training windows are ETH's: HOTEL's are another set
+    hotel.write_text(row_file.read_text())
+    for flags, says in (
+        (["--nearest-row", str(out / "rows" / "eth__sfm.json")], "is a sfm row"),
+        (["--nearest-row", str(hotel), "--scene", "hotel"], "made on other training windows"),
+    ):
+        proc = subprocess.run([*compose, *flags], capture_output=True, text=True, timeout=300, cwd=REPO)
+        assert proc.returncode != 0 and says in proc.stderr, proc.stderr
+    proc = subprocess.run(
+        [*plot, "--nearest-row", str(row_file), "--nearest", "40", "0.4"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=REPO,
+    )
+    assert proc.returncode != 0 and "pass one" in proc.stderr
+
+
 def test_bench_eth_ucy_trains_every_method_on_the_windows_and_their_images(shared_data, tmp_path):
     """``--symmetries mirror reverse``: the lookup's database and the flows' training windows are the
     training windows and their three images; the saved model records it, and a row without them is
