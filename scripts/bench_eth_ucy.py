@@ -799,7 +799,7 @@ def lookup_of_row(row_file: Path, train: Tensor, obs: int) -> NearestFutures:
     saved = json.loads(row_file.read_text())
     settings, row = saved["settings"], saved["row"]
     if settings["method"] != "nearest futures":
-        raise SystemExit(f"{row_file} is a {settings['method']} row: pass a nearest futures row")
+        raise SystemExit(f"{row_file} is a row of {settings['method']}: pass a nearest futures row")
     train = with_symmetries(train, settings["cfg"].get("symmetries") or [])
     if round(float(train.double().sum()), 6) != settings["data_sum"][0]:
         raise SystemExit(
@@ -810,7 +810,7 @@ def lookup_of_row(row_file: Path, train: Tensor, obs: int) -> NearestFutures:
         train.shape[-1] - obs,
         row["neighbours"],
         row["pace_floor"],
-        init=settings["nearest"].get("init", "farthest"),
+        init=settings.get("nearest", {}).get("init", "farthest"),
         first_step_weight=row.get("first_step_weight", 1.0),  # rows saved before the options existed
         frame_steps=row.get("frame_steps"),
     )

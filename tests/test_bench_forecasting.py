@@ -324,7 +324,7 @@ def test_pictures_and_compositions_draw_the_lookup_as_a_bench_row_picked_it(shar
         "--nearest-frame-steps",
         "5",
     ]
-    lookup += ["--nearest-init", "first", "--symmetries", "mirror"]  # one non-default setting: no pick on val
+    lookup += ["--nearest-init", "first", "--symmetries", "mirror"]  # a grid of one setting, none the default
     result, _ = run_script("bench_eth_ucy.py", out, *root, "--methods", "nearest futures", "sfm", *lookup)
     row = {r["method"]: r for r in result["results"]}["nearest futures"]
     assert (row["neighbours"], row["first_step_weight"], row["frame_steps"]) == (40, 0.3, 5)
@@ -364,7 +364,7 @@ def test_pictures_and_compositions_draw_the_lookup_as_a_bench_row_picked_it(shar
     hotel = tmp_path / "hotel.json"  # the row's training windows are ETH's: HOTEL's are another set
     hotel.write_text(row_file.read_text())
     for flags, says in (
-        (["--nearest-row", str(out / "rows" / "eth__sfm.json")], "is a sfm row"),
+        (["--nearest-row", str(out / "rows" / "eth__sfm.json")], "is a row of sfm"),
         (["--nearest-row", str(hotel), "--scene", "hotel"], "made on other training windows"),
     ):
         proc = subprocess.run([*compose, *flags], capture_output=True, text=True, timeout=300, cwd=REPO)
