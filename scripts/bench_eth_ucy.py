@@ -796,6 +796,10 @@ def lookup_of_row(row_file: Path, train: Tensor, obs: int) -> NearestFutures:
     ``train`` (the scene's training windows) with the images the row's run added, so that pictures and
     compositions draw the lookup a table row scored. Errors say where the file is another method's or
     was made on other training windows (another scene or ``--root``)."""
+    if not row_file.is_file():
+        raise SystemExit(
+            f"no row at {row_file}: pass <out>/rows/<scene>__nearest_futures.json of a bench run"
+        )
     saved = json.loads(row_file.read_text())
     settings, row = saved["settings"], saved["row"]
     if settings["method"] != "nearest futures":

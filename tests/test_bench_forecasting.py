@@ -366,6 +366,7 @@ def test_pictures_and_compositions_draw_the_lookup_as_a_bench_row_picked_it(shar
     for flags, says in (
         (["--nearest-row", str(out / "rows" / "eth__sfm.json")], "is a row of sfm"),
         (["--nearest-row", str(hotel), "--scene", "hotel"], "made on other training windows"),
+        (["--nearest-row", str(tmp_path / "nope.json")], "no row at"),
     ):
         proc = subprocess.run([*compose, *flags], capture_output=True, text=True, timeout=300, cwd=REPO)
         assert proc.returncode != 0 and says in proc.stderr, proc.stderr
